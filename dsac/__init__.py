@@ -1,0 +1,28 @@
+"""dsac: single-file PyTorch agents for distributional soft actor-critic and their baselines.
+
+`from dsac import DQN` works for every agent class; the agent modules are imported on first use, so
+`python -m dsac.<agent>` runs its file as a script without importing it twice.
+"""
+
+import importlib
+
+__version__ = "0.1.0"
+
+# class name -> module that defines it
+_AGENTS = {
+    "ReplayBuffer": "dsac.buffer",
+    "DQN": "dsac.dqn",
+    "DQNConfig": "dsac.dqn",
+}
+
+__all__ = sorted(_AGENTS)
+
+
+def __getattr__(name: str):
+    if name in _AGENTS:
+        return getattr(importlib.import_module(_AGENTS[name]), name)
+    raise AttributeError(f"module 'dsac' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_AGENTS))

@@ -1,0 +1,226 @@
+"""The agent contract, checked for every agent class that `dsac` exports.
+
+Each agent needs an entry in CASES: the env it is tested on (one of its action space), a tiny config
+that makes a run of a few hundred steps cheap, an env of the wrong action space, and a CLI module.
+An agent exported by `dsac` without an entry fails `test_every_agent_has_a_case`.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import dsac
+
+TINY_DQN = dict(buffer_size=400, learning_starts=64, batch_size=32, hidden_sizes=(16, 16),
+                target_update_interval=20, exploration_steps=200)
+
+# class name -> (env, tiny overrides, env with an unsupported action space, module)
+CASES: dict[str, tuple[str, dict, str, str]] = {
+    "DQN": ("cartpole", TINY_DQN, "pendulum", "dsac.dqn"),
+}
+
+AGENTS = sorted(name for name in dsac.__all__ if name in CASES)
+STEPS = 400
+
+
+def make(name, seed=0, **extra):
+    env, tiny, _, _ = CASES[name]
+    return getattr(dsac, name)(env, seed=seed, **{**tiny, **extra})
+
+
+def flat_state(obj, prefix="", skip=("elapsed",)):
+    """Flatten a nested state dict into {path: value}, skipping wall-clock entries."""
+    out = {}
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if k in skip:
+                continue
+            out.update(flat_state(v, f"{prefix}/{k}", skip))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            out.update(flat_state(v, f"{prefix}[{i}]", skip))
+    else:
+        out[prefix] = obj
+    return out
+
+
+def assert_states_equal(a, b, skip=("elapsed",)):
+    fa, fb = flat_state(a, skip=skip), flat_state(b, skip=skip)
+    assert fa.keys() == fb.keys()
+    for key in fa:
+        x, y = fa[key], fb[key]
+        if isinstance(x, torch.Tensor):
+            assert torch.equal(x, y), key
+        else:
+            assert x == y, key
+
+
+def network_params(agent):
+    state = agent.state_dict()
+    return {k: v for k, v in flat_state(state).items() if isinstance(v, torch.Tensor) and "buffer" not in k
+            and "rng" not in k and "optimizer" not in k}
+
+
+def test_every_agent_has_a_case():
+    agents = [n for n in dsac.__all__ if n not in ("ReplayBuffer",) and not n.endswith("Config")]
+    missing = [n for n in agents if n not in CASES]
+    assert not missing, f"add contract cases for {missing}"
+    assert AGENTS
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_constructor_errors(name):
+    cls = getattr(dsac, name)
+    env, tiny, wrong_env, _ = CASES[name]
+    with pytest.raises(TypeError, match=name):
+        cls(env, no_such_field=1)
+    for bad in (dict(learning_rate=0.0), dict(learning_rate=-1e-3), dict(gamma=1.5), dict(gamma=-0.1),
+                dict(buffer_size=16, batch_size=32), dict(batch_size=0)):
+        with pytest.raises(ValueError, match=name):
+            cls(env, **{**tiny, **bad})
+    with pytest.raises(ValueError, match=rf"{name}.*(Discrete|Box)"):
+        cls(wrong_env, **tiny)
+    with pytest.raises(ValueError, match="cartpole"):  # unknown env lists the aliases
+        cls("no-such-env", **tiny)
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_learn_updates_and_predict(name):
+    agent = make(name)
+    before = {k: v.clone() for k, v in network_params(agent).items()}
+    assert agent.learn(STEPS) is agent
+    assert agent.num_timesteps == STEPS and agent.n_updates > 0
+    after = network_params(agent)
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    space = agent.env.observation_space
+    obs = space.sample()
+    single = agent.predict(obs)
+    assert agent.env.action_space.contains(np.asarray(single, dtype=agent.env.action_space.dtype))
+    batch = agent.predict(np.stack([obs] * 5))
+    assert len(batch) == 5
+    with pytest.raises(ValueError, match=name):
+        agent.predict(np.zeros(space.shape[0] + 1))
+    with pytest.raises(ValueError, match=name):
+        agent.predict(np.full(space.shape, np.nan))
+    returns = agent.evaluate(2, seed=0)
+    assert returns.shape == (2,) and np.isfinite(returns).all()
+    assert np.array_equal(returns, agent.evaluate(2, seed=0))
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_seeding(name):
+    a, b, c = make(name, seed=1).learn(STEPS), make(name, seed=1).learn(STEPS), make(name, seed=2).learn(STEPS)
+    pa, pb, pc = network_params(a), network_params(b), network_params(c)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert any(not torch.equal(pa[k], pc[k]) for k in pa)
+    assert a.episodes == b.episodes
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_save_load_round_trip_and_one_update(name, tmp_path):
+    agent = make(name).learn(STEPS)
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    assert not list(tmp_path.glob("*.tmp"))
+    torch.load(path, weights_only=True)  # never executes code
+    loaded = getattr(dsac, name).load(path)
+    # saved mid-episode: the loaded agent starts a new episode (the env's inner state is not saved)
+    assert_states_equal(agent.state_dict(), loaded.state_dict(), skip=("elapsed", "in_episode"))
+    obs = np.stack([agent.env.observation_space.sample() for _ in range(8)])
+    assert np.array_equal(np.asarray(agent.predict(obs)), np.asarray(loaded.predict(obs)))
+    # promise (1): the same update from the same state gives exactly the same parameters
+    agent._train_step()
+    loaded._train_step()
+    assert_states_equal(network_params(agent), network_params(loaded))
+    no_buffer = getattr(dsac, name).load(path, load_buffer=False)
+    assert len(no_buffer.buffer) == 0
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_bit_identical_continuation(name, tmp_path):
+    total = 2 * STEPS
+    reference = make(name).learn(total)
+    # an episode boundary somewhere in the middle
+    ends = [s for s, _, _ in reference.episodes if STEPS // 2 <= s <= total - 50]
+    assert ends, "no episode ended in the window; lengthen the test run"
+    k = ends[0]
+    first = make(name).learn(k)
+    first.save(tmp_path / "k.pt")
+    resumed = getattr(dsac, name).load(tmp_path / "k.pt").learn(total - k)
+    assert resumed.num_timesteps == total
+    assert resumed.episodes == reference.episodes
+    assert_states_equal(reference.state_dict(), resumed.state_dict())
+
+
+class HugeReward(gym.Wrapper):
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, 1e38, terminated, truncated, info
+
+
+class NanObservation(gym.Wrapper):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return np.full_like(obs, np.nan), reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_non_finite_loss_and_observation(name, tmp_path):
+    env, tiny, _, _ = CASES[name]
+    cls = getattr(dsac, name)
+    agent = cls(HugeReward(gym.make(dsac_env_id(env))), **tiny)
+    with pytest.raises(FloatingPointError, match=rf"{name}.*step \d+"):
+        agent.learn(STEPS, run_dir=tmp_path, checkpoint_every=10**9)
+    agent = cls(NanObservation(gym.make(dsac_env_id(env))), **tiny)
+    with pytest.raises(ValueError, match=rf"{name}.*obs"):
+        agent.learn(10)
+
+
+def dsac_env_id(alias):
+    import envs
+
+    return envs.resolve(alias)
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_cli_run_dir_and_resume(name, tmp_path):
+    env, tiny, _, module = CASES[name]
+    run_dir = tmp_path / "run"
+    flags = []
+    for key, value in tiny.items():
+        flags.append("--" + key.replace("_", "-"))
+        flags += [str(v) for v in value] if isinstance(value, tuple) else [str(value)]
+    base = [sys.executable, "-m", module, "--env", env, "--run-dir", str(run_dir), "--no-progress",
+            "--checkpoint-every", "100", "--eval-episodes", "1", *flags]
+    out = subprocess.run([*base, "--total-steps", "300"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "final evaluation return" in out.stdout
+    for f in ("config.json", "episodes.csv", "metrics.csv", "checkpoint.pt", "learning_curve.png"):
+        assert (run_dir / f).exists(), f
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["batch_size"] == tiny["batch_size"]
+    header = (run_dir / "episodes.csv").read_text().splitlines()[0]
+    assert header == "step,return,length,time"
+    out = subprocess.run([*base, "--total-steps", "500"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "resuming" in out.stdout
+    steps = [int(line.split(",")[0]) for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"] == 500
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_cli_help_lists_every_field(name):
+    _, _, _, module = CASES[name]
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0
+    config = getattr(dsac, name)("cartpole" if CASES[name][0] == "cartpole" else CASES[name][0]).config
+    for field in vars(config):
+        assert "--" + field.replace("_", "-") in out.stdout, field

@@ -1,0 +1,188 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from dsac import DQN, dqn
+from dsac.dqn import dqn_loss
+
+
+def test_loss_hand_computed():
+    q = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
+    next_q = torch.tensor([[0.0, 5.0], [2.0, 1.0]], requires_grad=True)
+    args = (q, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]), next_q, torch.tensor([0.0, 1.0]), 0.5)
+    # targets: 1 + 0.5 * max(0, 5) = 3.5 and 0 (terminal); q(s, a) = 2 and 3; errors 1.5 and -3
+    mse = dqn_loss(*args)
+    assert mse.item() == pytest.approx((1.5**2 + 3**2) / 2)
+    huber = dqn_loss(*args, loss="huber")
+    assert huber.item() == pytest.approx(((1.5 - 0.5) + (3 - 0.5)) / 2)
+    mse.backward()
+    assert next_q.grad is None  # the target is a constant
+    assert torch.allclose(q.grad, torch.tensor([[0.0, -1.5], [3.0, 0.0]]))
+    with pytest.raises(ValueError, match="unknown loss"):
+        dqn_loss(*args, loss="l1")
+
+
+def test_epsilon_schedule():
+    agent = DQN("cartpole", exploration_steps=100, exploration_initial_eps=1.0, exploration_final_eps=0.1)
+    for step, eps in ((0, 1.0), (50, 0.55), (100, 0.1), (10_000, 0.1)):
+        agent.num_timesteps = step
+        assert agent.epsilon == pytest.approx(eps)
+
+
+def test_presets_and_overrides(monkeypatch):
+    monkeypatch.setitem(dqn.PRESETS, "cartpole", {"gamma": 0.5, "hidden_sizes": (8,)})
+    assert DQN("cartpole").config.gamma == 0.5
+    assert DQN("cartpole", gamma=0.9).config.gamma == 0.9  # explicit override wins
+    assert DQN("CartPole-v1").config.gamma == 0.99  # a plain gymnasium id gets the defaults
+    assert DQN(gym.make("CartPole-v1")).config.gamma == 0.99
+    assert DQN("cartpole", hidden_sizes=[32, 16]).config.hidden_sizes == (32, 16)  # JSON lists
+    assert [m.out_features for m in DQN("cartpole", hidden_sizes=(32, 16)).q_net.layers] == [32, 16, 2]
+
+
+def test_thesis_table_a1_defaults():
+    cfg = DQN("cartpole").config
+    assert (cfg.buffer_size, cfg.learning_starts, cfg.batch_size, cfg.learning_rate) == (10_000, 257, 256, 2.5e-4)
+    assert (cfg.exploration_initial_eps, cfg.exploration_final_eps, cfg.exploration_steps) == (1.0, 0.05, 5000)
+    assert (cfg.gamma, cfg.hidden_sizes, cfg.target_update_interval, cfg.loss) == (0.99, (128, 128), 100, "mse")
+
+
+def set_preference(net, action):
+    with torch.no_grad():
+        last = net.layers[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([10.0, -10.0]) * (1 if action == 0 else -1))
+
+
+@pytest.mark.parametrize("act_with_target,expected", [(False, 0), (True, 1)])
+def test_act_with_target(act_with_target, expected):
+    agent = DQN("cartpole", act_with_target=act_with_target, exploration_initial_eps=0.0,
+                exploration_final_eps=0.0)
+    set_preference(agent.q_net, 0)
+    set_preference(agent.target_net, 1)
+    obs = np.zeros(4, dtype=np.float32)
+    assert all(agent._act(obs) == expected for _ in range(10))
+    assert agent.predict(obs) == 0  # predict always uses the online network
+
+
+def test_hard_target_update_every_c_steps():
+    agent = DQN("cartpole", target_update_interval=50, learning_starts=10, batch_size=8, hidden_sizes=(8,))
+    agent.learn(50)
+    same = lambda: all(torch.equal(a, b) for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters()))
+    assert same()
+    agent.learn(10)
+    assert not same()
+    agent.learn(40)
+    assert same()
+
+
+class Counter(gym.Env):
+    """obs = [t]; never terminates; a TimeLimit truncates it."""
+
+    observation_space = gym.spaces.Box(-100, 100, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([self.t], np.float32), 1.0, False, False, {}
+
+
+def test_truncation_stores_true_final_observation_and_bootstraps():
+    env = gym.wrappers.TimeLimit(Counter(), max_episode_steps=5)
+    agent = DQN(env, learning_starts=1000, buffer_size=100, batch_size=4)
+    agent.learn(12)
+    buf = agent.buffer
+    assert buf.obs[:12, 0].tolist() == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1]
+    assert buf.next_obs[:12, 0].tolist() == [1, 2, 3, 4, 5, 1, 2, 3, 4, 5, 1, 2]
+    assert not buf.terminated[:12].any()
+    assert [(s, n) for s, _, n in agent.episodes] == [(5, 5), (10, 5)]
+
+
+def test_learn_continues_across_calls():
+    a = DQN("cartpole", learning_starts=32, batch_size=16, hidden_sizes=(8,), buffer_size=200)
+    b = DQN("cartpole", learning_starts=32, batch_size=16, hidden_sizes=(8,), buffer_size=200)
+    a.learn(150)
+    b.learn(70).learn(80)
+    assert a.episodes == b.episodes
+    assert all(torch.equal(x, y) for x, y in zip(a.q_net.parameters(), b.q_net.parameters()))
+
+
+def test_callback_can_stop_training():
+    agent = DQN("cartpole", learning_starts=1000)
+    agent.learn(500, callback=lambda ag: ag.num_timesteps < 42)
+    assert agent.num_timesteps == 42
+
+
+def test_checkpoints_written_at_episode_boundaries(tmp_path):
+    agent = DQN("cartpole", learning_starts=50, batch_size=16, hidden_sizes=(8,), buffer_size=300)
+    saved = []
+    original = agent.save
+
+    def spy(path):
+        saved.append((agent.num_timesteps, agent._obs is None))
+        original(path)
+
+    agent.save = spy
+    agent.learn(600, run_dir=tmp_path, checkpoint_every=200)
+    periodic, final = saved[:-1], saved[-1]
+    assert len(periodic) >= 2 and all(at_boundary for _, at_boundary in periodic)
+    assert final[0] == 600
+    ends = {s for s, _, _ in agent.episodes}
+    assert all(step in ends for step, _ in periodic)
+
+
+def test_non_finite_parameters_keep_last_good_checkpoint(tmp_path):
+    agent = DQN("cartpole", learning_starts=50, batch_size=16, hidden_sizes=(8,), buffer_size=300)
+    agent.learn(100, run_dir=tmp_path)
+    good = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    with torch.no_grad():
+        agent.q_net.layers[0].weight[0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"DQN.*step 100"):
+        agent.save(tmp_path / "checkpoint.pt")
+    kept = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert torch.equal(kept["q_net"]["layers.0.weight"], good["q_net"]["layers.0.weight"])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Learning and the SB3 comparison (slow): thesis Table A.1 preset on CartPole-v1, 50k steps, 3 seeds.
+# ---------------------------------------------------------------------------------------------------
+
+SEEDS = (0, 1, 2)
+
+
+def last20(episodes):
+    return float(np.mean([r for _, r, _ in episodes[-20:]]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_learns_cartpole(seed):
+    agent = DQN("cartpole", seed=seed).learn(50_000)
+    print(f"DQN seed {seed}: last-20 mean {last20(agent.episodes):.1f}")
+    assert last20(agent.episodes) >= 450
+
+
+@pytest.mark.slow
+def test_not_worse_than_sb3():
+    from stable_baselines3 import DQN as SB3DQN
+    from stable_baselines3.common.monitor import Monitor
+
+    ours, theirs = [], []
+    for seed in SEEDS:
+        # Huber loss and no clipping on both sides: SB3 has no squared-error option
+        agent = DQN("cartpole", seed=seed, loss="huber").learn(50_000)
+        ours.append(last20(agent.episodes))
+        env = Monitor(gym.make("CartPole-v1"))
+        model = SB3DQN("MlpPolicy", env, learning_rate=2.5e-4, buffer_size=10_000, learning_starts=257,
+                       batch_size=256, gamma=0.99, train_freq=1, gradient_steps=1, target_update_interval=100,
+                       exploration_initial_eps=1.0, exploration_final_eps=0.05, exploration_fraction=0.1,
+                       max_grad_norm=1e10, policy_kwargs=dict(net_arch=[128, 128]), seed=seed, device="cpu")
+        model.learn(50_000)
+        theirs.append(float(np.mean(env.get_episode_rewards()[-20:])))
+    print(f"dsac DQN {ours}, SB3 DQN {theirs}")
+    assert np.mean(ours) >= np.mean(theirs) - np.std(theirs)
