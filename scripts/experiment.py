@@ -1,0 +1,613 @@
+"""Many runs: algorithms x environments x seeds x config overrides, locally or on Slurm.
+
+Each run is one call of an agent's CLI (`python -m dsac.<algo>`, here called in a worker process) and
+writes the usual run directory at
+
+    <results>/<experiment>/<env>/<algo>[/<override-tag>]/seed<k>/
+
+plus three files of this script: `spec.json` (what the run is), `overrides.json` (the config handed to
+the agent CLI with `--config`), `run.log` (the CLI's output) and, once it has finished, `done.json`.
+
+Examples:
+
+    # 3 algorithms x 5 seeds on CartPole, C in {1, 20, 50, 100}, two worker processes
+    python scripts/experiment.py --name stability --algos dqn qrdqn iqn --envs cartpole --seeds 5 \
+        --grid target_update_interval=1,20,50,100 --total-steps 50000 --workers 2
+
+    # the same from a file (TOML or JSON, see `load_grid_file`), Slurm through submitit
+    python scripts/experiment.py --file stability.toml --launcher submitit --slurm-partition cpu
+
+Nothing is lost. A run with `done.json` for at least the requested steps is skipped; any other run is
+handed to the agent CLI, which resumes from `checkpoint.pt` when there is one. Kill this command at any
+moment (Ctrl-C, `kill -9`, a node going down) and re-run it: what finished is skipped, what was
+interrupted continues from its last periodic checkpoint. Because the periodic checkpoints are taken at
+episode boundaries and resume bit-identically (the agent contract), the re-run's `episodes.csv` equals
+an uninterrupted run's in the `step`, `return` and `length` columns, row for row (the `time` column is
+wall-clock and differs). What does differ after a resume: `metrics.csv` rows hold wall time and steps/s,
+and the first row after a resume averages loss and q over the steps since the resume only. Re-running
+with a larger `--total-steps` extends finished runs from their final checkpoint, which was taken
+mid-episode: that episode is dropped and a new one starts, so an extended run is NOT identical to a run
+launched with the larger total from the start.
+
+Each run's `spec.json` records the algorithm, env, seed and overrides; launching a different config into
+an existing run directory is refused (use another `--name`, or delete the directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import contextlib
+import itertools
+import json
+import multiprocessing
+import os
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+ALGOS = ("dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac")
+
+
+# ----------------------------------------------------------------------------------------------------
+# The grid
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunSpec:
+    """One run of the grid. `overrides` are config fields (the seed excluded) handed to the agent CLI."""
+
+    experiment: str
+    algo: str
+    env: str
+    seed: int
+    overrides: dict
+    tag: str
+    total_steps: int
+    checkpoint_every: int
+    eval_episodes: int
+    run_dir: str
+
+    def identity(self) -> dict:
+        """What makes two specs the same run (the step budget may change between launches)."""
+        return dict(algo=self.algo, env=self.env, seed=self.seed, overrides=self.overrides)
+
+
+def parse_value(text: str):
+    """A CLI value: JSON when it parses (numbers, true/false/null, lists), else the plain string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_assignment(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip().replace("-", "_"), value.strip()
+
+
+def parse_grid_values(text: str) -> list:
+    """`1,20,50` -> [1, 20, 50]; a JSON list (`[[64,64],[256,256]]`) is taken as the list of values."""
+    value = parse_value(text)
+    if isinstance(value, list):
+        return value
+    return [parse_value(part.strip()) for part in text.split(",")]
+
+
+def parse_seeds(value) -> list[int]:
+    """5 -> [0..4]; '3-6' -> [3, 4, 5, 6]; '1,4,9' or [1, 4, 9] -> those."""
+    if isinstance(value, int):
+        return list(range(value))
+    if isinstance(value, (list, tuple)):
+        return [int(v) for v in value]
+    text = str(value).strip()
+    if text.isdigit():
+        return list(range(int(text)))
+    seeds: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-")
+            seeds.extend(range(int(lo), int(hi) + 1))
+        else:
+            seeds.append(int(part))
+    return seeds
+
+
+def format_tag_value(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return "-".join(format_tag_value(v) for v in value)
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value).replace("/", "_")
+
+
+def override_tag(assignment: dict) -> str:
+    """{'target_update_interval': 20, 'hidden_sizes': [64, 64]}
+    -> 'target_update_interval=20,hidden_sizes=64-64'."""
+    return ",".join(f"{k}={format_tag_value(v)}" for k, v in assignment.items())
+
+
+def expand_grid(grid: dict) -> list[dict]:
+    """Cartesian product of {field: [values]} in the given order; [{}] for an empty grid."""
+    keys = list(grid)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(grid[k] for k in keys))]
+
+
+def env_dirname(env: str) -> str:
+    return env.replace("/", "_")
+
+
+def build_runs(groups: list[dict], experiment: str, results: str | os.PathLike) -> list[RunSpec]:
+    """RunSpecs of every group ({algos, envs, seeds, overrides, grid, total_steps, checkpoint_every,
+    eval_episodes}), ordered seed-major so that a partly done experiment has every config at equal seeds."""
+    root = Path(results).resolve() / experiment
+    runs: dict[str, RunSpec] = {}
+    for group in groups:
+        for key in ("algos", "envs", "total_steps"):
+            if not group.get(key):
+                raise ValueError(f"experiment: a group without {key!r}: {group}")
+        for algo in group["algos"]:
+            if algo not in ALGOS:
+                print(f"experiment: note: {algo!r} is not one of {ALGOS}; trying module dsac.{algo}",
+                      file=sys.stderr)
+        fixed = dict(group.get("overrides") or {})
+        if "seed" in fixed or "seed" in (group.get("grid") or {}):
+            raise ValueError("experiment: give seeds with --seeds / `seeds`, not as an override")
+        for seed in parse_seeds(group.get("seeds", 1)):
+            for env in group["envs"]:
+                for algo in group["algos"]:
+                    for assignment in expand_grid(group.get("grid") or {}):
+                        tag = override_tag(assignment)
+                        parts = [env_dirname(env), algo] + ([tag] if tag else []) + [f"seed{seed}"]
+                        run_dir = root.joinpath(*parts)
+                        spec = RunSpec(
+                            experiment=experiment, algo=algo, env=env, seed=seed,
+                            overrides={**fixed, **assignment}, tag=tag,
+                            total_steps=int(group["total_steps"]),
+                            checkpoint_every=int(group.get("checkpoint_every", 10_000)),
+                            eval_episodes=int(group.get("eval_episodes", 10)), run_dir=str(run_dir))
+                        if str(run_dir) in runs and runs[str(run_dir)].identity() != spec.identity():
+                            raise ValueError(f"experiment: two groups write {run_dir} with different configs")
+                        runs[str(run_dir)] = spec
+    return sorted(runs.values(), key=lambda r: r.seed)
+
+
+def load_grid_file(path: str | os.PathLike) -> dict:
+    """A TOML or JSON experiment file. Top-level keys are the defaults of every group:
+
+        name = "stability"                 # the experiment (results/<name>/...)
+        envs = ["cartpole"]
+        seeds = 5                          # or [0, 1, 2] or "0-4"
+        total_steps = 50000
+        checkpoint_every = 5000
+        eval_episodes = 10
+        [overrides]                        # fixed config fields of every run
+        learning_starts = 1000
+        [[group]]                          # optional; without groups the top level is the one group
+        algos = ["dqn", "qrdqn", "iqn"]
+        grid = { target_update_interval = [1, 20, 50, 100] }
+        [[group]]
+        algos = ["discrete_sac", "qrsac", "iqnsac"]
+        grid = { target_update_interval = [1, 2, 10, 20] }
+
+    A group's keys replace the top-level ones, except `overrides`, which are merged.
+    """
+    path = Path(path)
+    if path.suffix == ".toml":
+        import tomllib
+
+        return tomllib.loads(path.read_text())
+    return json.loads(path.read_text())
+
+
+def groups_from(file_data: dict, cli: dict) -> list[dict]:
+    """Groups of the file, with the CLI's values (those given) replacing the file's top level."""
+    top = {k: v for k, v in file_data.items() if k != "group"}
+    for key, value in cli.items():
+        if value is None:
+            continue
+        if key == "overrides":
+            top["overrides"] = {**(top.get("overrides") or {}), **value}
+        elif key == "grid":
+            top["grid"] = {**(top.get("grid") or {}), **value}
+        else:
+            top[key] = value
+    groups = file_data.get("group") or [{}]
+    out = []
+    for group in groups:
+        merged = {**top, **group}
+        merged["overrides"] = {**(top.get("overrides") or {}), **(group.get("overrides") or {})}
+        out.append(merged)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# One run (in a worker process or a Slurm job)
+# ----------------------------------------------------------------------------------------------------
+
+
+def read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def is_done(spec: RunSpec) -> bool:
+    done = read_json(Path(spec.run_dir) / "done.json")
+    return bool(done) and int(done.get("total_steps", -1)) >= spec.total_steps
+
+
+def last_step(run_dir: str | os.PathLike) -> int:
+    """The largest step logged in episodes.csv / metrics.csv (cheap: reads the files' tails)."""
+    best = 0
+    for name in ("episodes.csv", "metrics.csv"):
+        path = Path(run_dir) / name
+        try:
+            with open(path, "rb") as f:
+                f.seek(0, os.SEEK_END)
+                size = f.tell()
+                f.seek(max(0, size - 512))
+                lines = f.read().decode(errors="replace").strip().splitlines()
+        except OSError:
+            continue
+        for line in reversed(lines):
+            head = line.split(",")[0]
+            try:
+                best = max(best, int(float(head)))
+                break
+            except ValueError:
+                continue
+    return best
+
+
+def _limit_threads() -> None:
+    """One torch (and BLAS/OpenMP) thread, set before torch is imported."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _die_with_parent() -> None:
+    """Linux: get SIGKILL when the launching process dies, so no orphan keeps writing a run dir."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        parent = os.getppid()
+        libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before prctl
+            os._exit(1)
+    except OSError:
+        pass
+
+
+def init_local_worker() -> None:
+    _die_with_parent()
+    _limit_threads()
+
+
+def run_one(spec: RunSpec) -> dict:
+    """Train one run to `spec.total_steps` through the agent's CLI (resuming it), then mark it done."""
+    import fcntl
+    import importlib
+
+    _limit_threads()
+    run_dir = Path(spec.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with open(run_dir / ".lock", "w") as lock:
+        # A run dir has one writer at a time (e.g. a job of an earlier launch that is still running).
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if is_done(spec):
+            return {"run_dir": spec.run_dir, "status": "skipped"}
+        write_json(run_dir / "overrides.json", {**spec.overrides, "seed": spec.seed})
+        argv = ["--env", spec.env, "--total-steps", str(spec.total_steps), "--run-dir", str(run_dir),
+                "--checkpoint-every", str(spec.checkpoint_every), "--config", str(run_dir / "overrides.json"),
+                "--eval-episodes", str(spec.eval_episodes), "--threads", "1", "--no-progress"]
+        module = importlib.import_module(f"dsac.{spec.algo}")
+        with open(run_dir / "run.log", "a") as log, contextlib.redirect_stdout(log), \
+                contextlib.redirect_stderr(log):
+            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {' '.join(argv)}",
+                  flush=True)
+            try:
+                module.main(argv)
+            except SystemExit as err:  # argparse errors
+                if err.code not in (0, None):
+                    raise RuntimeError(f"dsac.{spec.algo} CLI exited with {err.code}; "
+                                       f"see {run_dir}/run.log") from None
+        write_json(run_dir / "done.json", {"total_steps": spec.total_steps,
+                                           "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+    return {"run_dir": spec.run_dir, "status": "done", "wall_s": time.time() - start}
+
+
+class SlurmRun:
+    """A submitit-checkpointable call of `run_one`: on preemption or timeout the job is requeued and the
+    run resumes from its last checkpoint."""
+
+    def __init__(self, spec: RunSpec):
+        self.spec = spec
+
+    def __call__(self) -> dict:
+        return run_one(self.spec)
+
+    def checkpoint(self, *args, **kwargs):
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(SlurmRun(self.spec))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Launchers: both give concurrent.futures.Future objects
+# ----------------------------------------------------------------------------------------------------
+
+
+def local_executor(workers: int) -> cf.Executor:
+    """A process pool: spawned workers (no torch state shared with the launcher), one torch thread each,
+    a fresh process per run (a run's global state never leaks into the next)."""
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=init_local_worker, max_tasks_per_child=1)
+
+
+class SubmititExecutor:
+    """submitit jobs behind the concurrent.futures interface: `submit_all` sends one Slurm job array and
+    returns a `concurrent.futures.Future` per run, completed by a thread that polls the jobs."""
+
+    def __init__(self, folder: str | os.PathLike, cluster: str | None, parameters: dict,
+                 poll_s: float = 15.0):
+        try:
+            import submitit
+        except ImportError as err:
+            raise SystemExit("experiment: --launcher submitit needs `pip install submitit`") from err
+        self._executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster)
+        self._executor.update_parameters(**parameters)
+        self._jobs: list[tuple[object, cf.Future]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._poll_s = poll_s
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+
+    def submit_all(self, fn, items) -> list[cf.Future]:
+        import cloudpickle
+
+        # The jobs unpickle this module's functions by value: scripts/ need not be importable there.
+        module = sys.modules[fn.__module__]
+        if module.__name__ != "__main__":
+            cloudpickle.register_pickle_by_value(module)
+        with self._executor.batch():
+            jobs = [self._executor.submit(SlurmRun(item)) for item in items]
+        futures = []
+        for job in jobs:
+            future: cf.Future = cf.Future()
+            future.set_running_or_notify_cancel()
+            future.job = job  # type: ignore[attr-defined]
+            futures.append(future)
+            with self._lock:
+                self._jobs.append((job, future))
+        return futures
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self._poll_s if self._jobs else 0.5):
+            with self._lock:
+                pending = list(self._jobs)
+            for job, future in pending:
+                try:
+                    finished = job.done()
+                except Exception:  # noqa: BLE001 - a failed status query is retried on the next poll
+                    continue
+                if not finished:
+                    continue
+                try:
+                    future.set_result(job.result())
+                except Exception as err:  # noqa: BLE001 - the job's error goes to the future
+                    future.set_exception(err)
+                with self._lock:
+                    self._jobs.remove((job, future))
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        if cancel_futures:
+            with self._lock:
+                for job, _ in self._jobs:
+                    with contextlib.suppress(Exception):
+                        job.cancel()
+        self._stop.set()
+
+
+def submit_all(executor, fn, items) -> list[cf.Future]:
+    if hasattr(executor, "submit_all"):
+        return executor.submit_all(fn, items)
+    return [executor.submit(fn, item) for item in items]
+
+
+# ----------------------------------------------------------------------------------------------------
+# The launcher
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Progress:
+    steps: dict = field(default_factory=dict)  # run_dir -> steps seen
+
+    def total(self) -> int:
+        return sum(self.steps.values())
+
+
+def check_specs(runs: list[RunSpec]) -> None:
+    """Refuse to launch a config into a run dir that holds another one; write spec.json of new runs."""
+    conflicts = []
+    for spec in runs:
+        path = Path(spec.run_dir) / "spec.json"
+        old = read_json(path)
+        if old is not None:
+            old_identity = {k: old.get(k) for k in ("algo", "env", "seed", "overrides")}
+            if old_identity != json.loads(json.dumps(spec.identity())):
+                conflicts.append(f"{spec.run_dir}: holds {old_identity}, asked for {spec.identity()}")
+    if conflicts:
+        raise SystemExit("experiment: run directories hold other configs "
+                         "(use another --name or delete them):\n"
+                         + "\n".join(conflicts))
+    for spec in runs:
+        Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
+        write_json(Path(spec.run_dir) / "spec.json", asdict(spec))
+
+
+def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = True) -> dict:
+    """Run every spec not done yet on `executor`.
+
+    Returns {'done': [run dirs], 'skipped': [run dirs], 'failed': {run dir: error}}."""
+    from tqdm.auto import tqdm
+
+    check_specs(runs)
+    skipped = [r for r in runs if is_done(r)]
+    todo = [r for r in runs if not is_done(r)]
+    seen = Progress({r.run_dir: (r.total_steps if is_done(r) else min(last_step(r.run_dir), r.total_steps))
+                     for r in runs})
+    bar = tqdm(total=sum(r.total_steps for r in runs), initial=seen.total(), unit="step", dynamic_ncols=True,
+               disable=not progress, desc="env steps", smoothing=0.05)
+    done, failed = [], {}
+
+    def postfix(running: int) -> None:
+        bar.set_postfix_str(f"runs {len(done) + len(skipped)}/{len(runs)} done, {running} running, "
+                            f"{len(failed)} failed", refresh=False)
+
+    futures = dict(zip(submit_all(executor, run_one, todo), todo, strict=True))
+    pending = set(futures)
+    postfix(0)
+    bar.refresh()
+    try:
+        while pending:
+            finished, pending = cf.wait(pending, timeout=poll_s, return_when=cf.FIRST_COMPLETED)
+            for future in finished:
+                spec = futures[future]
+                try:
+                    future.result()
+                    done.append(spec.run_dir)
+                    steps = spec.total_steps
+                except Exception as err:  # noqa: BLE001 - report every failed run at the end
+                    failed[spec.run_dir] = f"{type(err).__name__}: {err}"
+                    steps = min(last_step(spec.run_dir), spec.total_steps)
+                    bar.write(f"FAILED {spec.run_dir}: {failed[spec.run_dir]} (log: {spec.run_dir}/run.log)")
+                bar.update(steps - seen.steps[spec.run_dir])
+                seen.steps[spec.run_dir] = steps
+            running = 0
+            for future in pending:
+                if future.running():
+                    running += 1
+                    spec = futures[future]
+                    steps = min(last_step(spec.run_dir), spec.total_steps)
+                    bar.update(steps - seen.steps[spec.run_dir])
+                    seen.steps[spec.run_dir] = steps
+            # A process pool hands one run more than it has workers to its queue: count no more than workers.
+            postfix(min(running, getattr(executor, "_max_workers", running)))
+            bar.refresh()
+    except KeyboardInterrupt:
+        bar.write("experiment: interrupted; re-run the same command to continue (finished runs are skipped, "
+                  "the others resume from their last checkpoint)")
+        executor.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        bar.close()
+    executor.shutdown(wait=True)
+    return {"done": done, "skipped": [r.run_dir for r in skipped], "failed": failed}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.strip().splitlines()[2:]))
+    p.add_argument("--file", help="TOML or JSON experiment file (CLI values replace its top-level keys)")
+    p.add_argument("--name", help="experiment name: results/<name>/ (default: the file's `name`)")
+    p.add_argument("--algos", nargs="+", help=f"algorithms ({', '.join(ALGOS)}): module dsac.<algo>")
+    p.add_argument("--envs", nargs="+", help="env aliases or gymnasium ids")
+    p.add_argument("--seeds", help="N (seeds 0..N-1), 'a-b' or 'a,b,c' (default 1)")
+    p.add_argument("--total-steps", type=int, help="env steps per run")
+    p.add_argument("--checkpoint-every", type=int, help="env steps between checkpoints (default 10000)")
+    p.add_argument("--eval-episodes", type=int,
+                   help="deterministic episodes at the end of a run (default 10)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", type=parse_assignment,
+                   help="fixed config field of every run (JSON value: 1e-3, true, [64,64]); repeatable")
+    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2", type=parse_assignment,
+                   help="config field to sweep (each value gets its own <override-tag> dir); repeatable")
+    p.add_argument("--results", default="results", help="results root (default ./results)")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+                   help="local worker processes, one torch thread each (default: half the cores)")
+    p.add_argument("--launcher", choices=("local", "submitit"), default="local")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s = p.add_argument_group("submitit (with --launcher submitit)")
+    s.add_argument("--submitit-cluster", default=None,
+                   help="submitit executor: slurm (default when sbatch exists), local or debug")
+    s.add_argument("--slurm-partition", default=None)
+    s.add_argument("--slurm-time-min", type=int, default=24 * 60, help="time limit of one job (minutes)")
+    s.add_argument("--slurm-mem-gb", type=float, default=4)
+    s.add_argument("--slurm-cpus", type=int, default=1, help="cpus per job (the run uses one torch thread)")
+    s.add_argument("--slurm-array-parallelism", type=int, default=256,
+                   help="jobs of the array running at once")
+    s.add_argument("--slurm-param", action="append", default=[], metavar="KEY=VALUE", type=parse_assignment,
+                   help="extra submitit parameter, e.g. slurm_account=abc or slurm_qos=long; repeatable")
+    s.add_argument("--poll-s", type=float, default=15.0, help="seconds between job status polls")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    file_data = load_grid_file(args.file) if args.file else {}
+    name = args.name or file_data.get("name")
+    if not name:
+        raise SystemExit("experiment: give --name (or `name` in --file)")
+    cli = dict(algos=args.algos, envs=args.envs, seeds=args.seeds, total_steps=args.total_steps,
+               checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
+               overrides={k: parse_value(v) for k, v in args.set} or None,
+               grid={k: parse_grid_values(v) for k, v in args.grid} or None)
+    try:
+        runs = build_runs(groups_from(file_data, cli), name, args.results)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
+    if args.dry_run:
+        for r in runs:
+            state = "done" if is_done(r) else (f"at step {last_step(r.run_dir)}" if Path(r.run_dir).exists()
+                                               else "new")
+            print(f"{r.run_dir}  [{state}]  {r.total_steps} steps  {json.dumps(r.overrides)}")
+        print(f"{len(runs)} runs")
+        return 0
+    if args.launcher == "local":
+        executor = local_executor(args.workers)
+    else:
+        params = dict(timeout_min=args.slurm_time_min, mem_gb=args.slurm_mem_gb,
+                      cpus_per_task=args.slurm_cpus, slurm_partition=args.slurm_partition,
+                      slurm_array_parallelism=args.slurm_array_parallelism,
+                      name=f"dsac-{name}")
+        params.update({k: parse_value(v) for k, v in args.slurm_param})
+        folder = Path(args.results).resolve() / name / ".submitit"
+        executor = SubmititExecutor(folder, args.submitit_cluster, params, poll_s=args.poll_s)
+    try:
+        summary = launch(runs, executor, poll_s=1.0 if args.launcher == "local" else args.poll_s,
+                         progress=not args.no_progress)
+    except KeyboardInterrupt:
+        return 130
+    print(f"experiment {name}: {len(summary['done'])} runs done, {len(summary['skipped'])} skipped (already "
+          f"done), {len(summary['failed'])} failed; results in {Path(args.results).resolve() / name}")
+    for run_dir, error in summary["failed"].items():
+        print(f"  failed: {run_dir}: {error}")
+    return 1 if summary["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

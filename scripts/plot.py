@@ -1,0 +1,487 @@
+"""Figures and tables of an experiment: thesis-style learning curves and rliable-style aggregates.
+
+    python scripts/plot.py results/<experiment> [--window 5000] [--out results/<experiment>/plots]
+
+Reads every run directory below the experiment folder (`<env>/<algo>[/<override-tag>]/seed<k>/`, as
+written by scripts/experiment.py; `spec.json` and `config.json` are used when present) and writes to
+`--out`:
+
+- `curves_<env>.png`: the thesis's method (Sec. 4.3). Each run's episode returns are expanded to one
+  value per env step (every step of an episode gets that episode's return), a trailing moving average
+  over `--window` steps (5000 in the thesis) is applied, and the mean over runs with a 95% confidence
+  interval (Student t over runs) is drawn, one curve per algorithm (and override tag). The curves end at
+  the shortest run's last finished episode, so every point averages all runs.
+- `aggregates.png` and `summary.md`: final performance in the style of rliable (Agarwal et al., 2021).
+  A run's final score is its mean per-step return over the last `--final-window` steps (default: the
+  moving-average window) before that common end. Per env: the interquartile mean (IQM) of each
+  variant's final scores, and the probability of improvement P(X > Y) of each distributional variant X
+  over its non-distributional counterpart Y (QR-DQN and IQN over DQN, QRSAC and IQNSAC over SAC,
+  Discrete QRSAC / IQNSAC over Discrete SAC; same override tag), each with a 95% stratified-bootstrap
+  percentile CI. With several envs, an "all envs" row aggregates min-max normalised scores.
+- `final_scores.csv`: one row per run (env, algo, tag, seed, final score, steps used).
+
+The `rliable` package is not used: its `arch` dependency (7.2) fails to import with pandas 3. The
+estimators here are the same (IQM = 25% trimmed mean as scipy.stats.trim_mean; P(X > Y) as the
+Mann-Whitney U statistic over m*n, averaged over tasks; runs resampled with replacement within each task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# distributional variant -> its non-distributional counterpart (a discrete QRSAC / IQNSAC compares with
+# discrete_sac: see `counterpart`)
+COUNTERPARTS = {"qrdqn": "dqn", "iqn": "dqn", "qrsac": "sac", "iqnsac": "sac"}
+ALGO_ORDER = ("dqn", "qrdqn", "iqn", "sac", "qrsac", "iqnsac", "discrete_sac")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Pure functions
+# ----------------------------------------------------------------------------------------------------
+
+
+def expand_to_steps(end_steps, returns) -> np.ndarray:
+    """One value per env step: episode i covers steps end_{i-1}+1 .. end_i and gives them its return.
+
+    expand_to_steps([2, 5], [10, 20]) -> [10, 10, 20, 20, 20] (steps 1..5). Steps after the last finished
+    episode have no value and are not included. A gap (an episode dropped by a mid-episode resume) is
+    filled with the return of the next finished episode.
+    """
+    ends = np.asarray(end_steps, dtype=np.int64)
+    rets = np.asarray(returns, dtype=np.float64)
+    if ends.shape != rets.shape or ends.ndim != 1:
+        raise ValueError(f"expand_to_steps: end_steps {ends.shape} and returns {rets.shape} "
+                         "must be 1-D of equal length")
+    if len(ends) == 0:
+        return np.zeros(0)
+    lengths = np.diff(ends, prepend=0)
+    if (lengths <= 0).any():
+        raise ValueError("expand_to_steps: episode end steps must be strictly increasing and > 0")
+    return np.repeat(rets, lengths)
+
+
+def moving_average(x, window: int) -> np.ndarray:
+    """Trailing mean: y[t] = mean(x[max(0, t - window + 1) : t + 1]); the first window-1 points average
+    what there is. moving_average([1, 2, 3, 4, 5], 2) -> [1, 1.5, 2.5, 3.5, 4.5]."""
+    if window < 1:
+        raise ValueError(f"moving_average: window must be >= 1, got {window}")
+    x = np.asarray(x, dtype=np.float64)
+    csum = np.concatenate([[0.0], np.cumsum(x)])
+    t = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, t - window)
+    return (csum[t] - csum[lo]) / (t - lo)
+
+
+def mean_ci(curves, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over runs (axis 0) and its Student-t confidence interval: mean -+ t_{(1+c)/2, n-1} * sd / sqrt(n).
+    One run: the interval is the mean itself."""
+    from scipy import stats
+
+    curves = np.asarray(curves, dtype=np.float64)
+    n = curves.shape[0]
+    mean = curves.mean(axis=0)
+    if n < 2:
+        return mean, mean.copy(), mean.copy()
+    half = stats.t.ppf((1 + confidence) / 2, n - 1) * curves.std(axis=0, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def _tasks(scores) -> list[np.ndarray]:
+    """A score set as a list of per-task 1-D arrays of run scores. Accepted: a flat sequence of numbers
+    (one task); a 2-D array of shape (runs, tasks), as rliable's score matrices; a list of per-task
+    sequences (which may differ in length)."""
+    if isinstance(scores, np.ndarray):
+        if scores.ndim == 1:
+            return [scores.astype(np.float64)]
+        return [scores[:, j].astype(np.float64) for j in range(scores.shape[1])]
+    scores = list(scores)
+    if all(np.ndim(t) == 0 for t in scores):
+        return [np.asarray(scores, dtype=np.float64)]
+    return [np.asarray(t, dtype=np.float64).ravel() for t in scores]
+
+
+def iqm(scores) -> float:
+    """Interquartile mean of all scores (every task pooled): the mean after dropping floor(n/4) from each
+    end of the sorted scores (scipy.stats.trim_mean(x, 0.25), as rliable). iqm([1..8]) = mean(3..6) = 4.5."""
+    x = np.sort(np.concatenate(_tasks(scores)))
+    if len(x) == 0:
+        raise ValueError("iqm: no scores")
+    cut = int(0.25 * len(x))
+    return float(x[cut:len(x) - cut].mean())
+
+
+def probability_of_improvement(x, y) -> float:
+    """P(X > Y): per task, the fraction of pairs (x_i, y_j) with x_i > y_j, ties counting one half; then the
+    mean over tasks. probability_of_improvement([1, 2, 3], [2]) = (0 + 0.5 + 1) / 3 = 0.5."""
+    xs, ys = _tasks(x), _tasks(y)
+    if len(xs) != len(ys):
+        raise ValueError(f"probability_of_improvement: {len(xs)} tasks vs {len(ys)}")
+    values = []
+    for a, b in zip(xs, ys, strict=True):
+        diff = a[:, None] - b[None, :]
+        values.append(float(((diff > 0) + 0.5 * (diff == 0)).mean()))
+    return float(np.mean(values))
+
+
+def stratified_bootstrap_ci(metric, *score_sets, reps: int = 2000, confidence: float = 0.95,
+                            seed: int = 0) -> tuple[float, float, float]:
+    """(point estimate, low, high): `metric(*score_sets)` and its percentile bootstrap interval, each
+    replicate resampling the runs of every task of every score set independently, with replacement
+    (stratified by task, as rliable's StratifiedBootstrap)."""
+    rng = np.random.default_rng(seed)
+    sets = [_tasks(s) for s in score_sets]
+    point = metric(*sets)
+    values = np.empty(reps)
+    for i in range(reps):
+        values[i] = metric(*[[t[rng.integers(len(t), size=len(t))] for t in tasks] for tasks in sets])
+    tail = 50 * (1 - confidence)
+    lo, hi = np.percentile(values, [tail, 100 - tail])
+    return float(point), float(lo), float(hi)
+
+
+def final_score(per_step, end: int, window: int) -> float:
+    """Mean per-step return over the `window` steps before `end` (the last moving-average point at `end`)."""
+    per_step = np.asarray(per_step, dtype=np.float64)[:end]
+    return float(per_step[max(0, len(per_step) - window):].mean())
+
+
+def counterpart(algo: str, agent_class: str | None = None) -> str | None:
+    """The non-distributional algorithm a distributional one is compared with (None for the others)."""
+    base = COUNTERPARTS.get(algo)
+    if base == "sac" and agent_class and agent_class.startswith("Discrete"):
+        return "discrete_sac"
+    return base
+
+
+# ----------------------------------------------------------------------------------------------------
+# Reading runs
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    env: str
+    algo: str
+    tag: str
+    seed: int
+    agent: str | None
+    run_dir: Path
+    end_steps: np.ndarray
+    returns: np.ndarray
+
+    @property
+    def variant(self) -> str:
+        return f"{self.algo} [{self.tag}]" if self.tag else self.algo
+
+
+def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    header, body = rows[0], [r for r in rows[1:] if r]
+    i_step, i_ret = header.index("step"), header.index("return")
+    steps = np.array([int(float(r[i_step])) for r in body], dtype=np.int64)
+    rets = np.array([float(r[i_ret]) for r in body], dtype=np.float64)
+    return steps, rets
+
+
+def load_runs(root: str | Path) -> list[Run]:
+    """Every run dir (a folder with episodes.csv) below `root`: env / algo / [tag /] seed<k>."""
+    root = Path(root)
+    runs = []
+    for path in sorted(root.rglob("episodes.csv")):
+        run_dir = path.parent
+        parts = run_dir.relative_to(root).parts
+        spec = _read_json(run_dir / "spec.json") or {}
+        config = _read_json(run_dir / "config.json") or {}
+        if spec:
+            env, algo, tag, seed = spec["env"], spec["algo"], spec.get("tag", ""), int(spec["seed"])
+        elif len(parts) >= 3 and parts[-1].startswith("seed"):
+            env, algo = parts[0], parts[1]
+            tag = "/".join(parts[2:-1])
+            seed = int(parts[-1][4:]) if parts[-1][4:].isdigit() else int(config.get("seed", 0))
+        else:
+            print(f"plot: skipping {run_dir}: not <env>/<algo>[/<tag>]/seed<k>", file=sys.stderr)
+            continue
+        steps, rets = read_episodes(path)
+        if len(steps) == 0:
+            print(f"plot: skipping {run_dir}: no finished episode", file=sys.stderr)
+            continue
+        runs.append(Run(env, algo, tag, seed, config.get("agent"), run_dir, steps, rets))
+    return runs
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _variant_key(variant: str):
+    algo = variant.split(" [")[0]
+    return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), variant)
+
+
+def _n_label(counts) -> str:
+    counts = sorted(set(counts))
+    return f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+
+
+# ----------------------------------------------------------------------------------------------------
+# Analysis and figures
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EnvData:
+    env: str
+    end: int                      # common last step (the shortest run)
+    x: np.ndarray                 # plotted steps (1-based)
+    curves: dict                  # variant -> (n_runs, len(x)) moving averages at x
+    finals: dict                  # variant -> (n_runs,) final scores
+    runs: dict                    # variant -> [Run]
+
+
+def analyse_env(env: str, runs: list[Run], window: int, final_window: int, points: int) -> EnvData:
+    end = int(min(r.end_steps[-1] for r in runs))
+    idx = np.unique(np.linspace(0, end - 1, min(points, end)).astype(np.int64))
+    curves, finals, by_variant = {}, {}, {}
+    for run in sorted(runs, key=lambda r: (_variant_key(r.variant), r.seed)):
+        per_step = expand_to_steps(run.end_steps, run.returns)[:end]
+        curves.setdefault(run.variant, []).append(moving_average(per_step, window)[idx])
+        finals.setdefault(run.variant, []).append(final_score(per_step, end, final_window))
+        by_variant.setdefault(run.variant, []).append(run)
+    return EnvData(env, end, idx + 1, {k: np.array(v) for k, v in curves.items()},
+                   {k: np.array(v) for k, v in finals.items()}, by_variant)
+
+
+def comparisons(data: EnvData, extra: list[tuple[str, str]] = ()) -> list[tuple[str, str]]:
+    """(variant X, counterpart Y) pairs present in the env: same override tag, plus the --compare pairs."""
+    pairs = []
+    for variant, runs in data.runs.items():
+        run = runs[0]
+        base_algo = counterpart(run.algo, run.agent)
+        if base_algo == "sac" and not any(r.algo == "sac" for rs in data.runs.values() for r in rs):
+            if any(r.algo == "discrete_sac" for rs in data.runs.values() for r in rs):
+                base_algo = "discrete_sac"  # the agent class is unknown; the env only has discrete SAC
+        if base_algo is None:
+            continue
+        base = f"{base_algo} [{run.tag}]" if run.tag else base_algo
+        if base in data.runs:
+            pairs.append((variant, base))
+    for x, y in extra:
+        if x in data.runs and y in data.runs and (x, y) not in pairs:
+            pairs.append((x, y))
+    return sorted(pairs, key=lambda p: (_variant_key(p[1]), _variant_key(p[0])))
+
+
+def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_by: str, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = sorted(data.curves, key=_variant_key)
+    if panel_by == "algo":
+        panels: dict[str, list[str]] = {}
+        for v in variants:
+            panels.setdefault(data.runs[v][0].algo, []).append(v)
+    else:
+        panels = {"": variants}
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.5), squeeze=False, sharey=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (name, members) in zip(axes[0], panels.items(), strict=True):
+        for i, variant in enumerate(members):
+            mean, lo, hi = mean_ci(data.curves[variant], confidence)
+            color = colors[i % len(colors)]
+            label = variant if panel_by != "algo" else (data.runs[variant][0].tag or variant)
+            ax.plot(data.x, mean, color=color, lw=1.6, label=f"{label} (n={len(data.curves[variant])})")
+            ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
+        ax.set_xlabel("env steps")
+        ax.set_title(name or data.env)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=9)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+    axes[0][0].set_ylabel(f"episode return ({window}-step moving average)")
+    counts = [len(c) for c in data.curves.values()]
+    fig.suptitle(f"{title}{data.env}: mean and {confidence:.0%} CI over "
+                 f"n = {_n_label(counts)} runs per curve")
+    fig.tight_layout()
+    path = out / f"curves_{data.env.replace('/', '_')}.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_aggregates(rows: list[dict], out: Path, confidence: float, title: str) -> Path:
+    """One row of panels per env: IQM per variant, P(X > Y) per comparison, each with its bootstrap CI."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    has_poi = any(r["poi"] for r in rows)
+    ncols = 2 if has_poi else 1
+    height = max(2.0, 0.45 * max(max(len(r["iqm"]), len(r["poi"])) for r in rows) + 1.4)
+    fig, axes = plt.subplots(len(rows), ncols, figsize=(6.2 * ncols, height * len(rows)), squeeze=False)
+    for row, ax_row in zip(rows, axes, strict=True):
+        names = [v for v, *_ in row["iqm"]]
+        pts = np.array([[p, lo, hi] for _, _, p, lo, hi in row["iqm"]])
+        y = np.arange(len(names))[::-1]
+        ax = ax_row[0]
+        ax.errorbar(pts[:, 0], y, xerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o", capsize=4)
+        ax.set_yticks(y, [f"{v} (n={n})" for v, n, *_ in row["iqm"]])
+        ax.set_xlabel("IQM of final score" + (" (min-max normalised)" if row["normalised"] else ""))
+        ax.set_title(f"{row['env']}: IQM, {confidence:.0%} bootstrap CI")
+        ax.grid(alpha=0.3, axis="x")
+        if has_poi:
+            ax = ax_row[1]
+            if row["poi"]:
+                labels = [f"{x} > {yv}" for x, yv, *_ in row["poi"]]
+                pts = np.array([[p, lo, hi] for *_, p, lo, hi in row["poi"]])
+                yy = np.arange(len(labels))[::-1]
+                ax.errorbar(pts[:, 0], yy, xerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o",
+                            capsize=4, color="C1")
+                ax.set_yticks(yy, labels)
+            ax.axvline(0.5, color="grey", ls="--", lw=1)
+            ax.set_xlim(-0.03, 1.03)
+            ax.set_xlabel("P(X > Y)")
+            ax.set_title(f"{row['env']}: probability of improvement")
+            ax.grid(alpha=0.3, axis="x")
+    fig.suptitle(f"{title}final performance")
+    fig.tight_layout()
+    path = out / "aggregates.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def aggregate(envs: list[EnvData], reps: int, confidence: float, extra_pairs, seed: int = 0) -> list[dict]:
+    """Rows (one per env, then 'all envs' when there are several) of IQM and P(X > Y) estimates."""
+    rows = []
+    ci = dict(reps=reps, confidence=confidence, seed=seed)
+    for data in envs:
+        iqms = [(v, len(s), *stratified_bootstrap_ci(iqm, s, **ci)) for v, s in
+                sorted(data.finals.items(), key=lambda kv: _variant_key(kv[0]))]
+        pois = [(x, y, len(data.finals[x]), len(data.finals[y]),
+                 *stratified_bootstrap_ci(probability_of_improvement, data.finals[x], data.finals[y], **ci))
+                for x, y in comparisons(data, extra_pairs)]
+        rows.append(dict(env=data.env, end=data.end, normalised=False, iqm=iqms, poi=pois))
+    common = set.intersection(*(set(d.finals) for d in envs)) if len(envs) > 1 else set()
+    if common:
+        normalised = {}
+        for data in envs:
+            every = np.concatenate(list(data.finals.values()))
+            lo, hi = every.min(), every.max()
+            scale = hi - lo if hi > lo else 1.0
+            for v in common:
+                normalised.setdefault(v, []).append((data.finals[v] - lo) / scale)
+        iqms = [(v, sum(len(t) for t in normalised[v]), *stratified_bootstrap_ci(iqm, normalised[v], **ci))
+                for v in sorted(common, key=_variant_key)]
+        pairs = set.intersection(*(set(comparisons(d, extra_pairs)) for d in envs))
+        pois = [(x, y, sum(len(t) for t in normalised[x]), sum(len(t) for t in normalised[y]),
+                 *stratified_bootstrap_ci(probability_of_improvement, normalised[x], normalised[y], **ci))
+                for x, y in sorted(pairs, key=lambda p: (_variant_key(p[1]), _variant_key(p[0])))]
+        rows.append(dict(env=f"all {len(envs)} envs", end=None, normalised=True, iqm=iqms, poi=pois))
+    return rows
+
+
+def markdown(rows: list[dict], envs: list[EnvData], args, name: str) -> str:
+    fw = args.final_window or args.window
+    lines = [f"# {name}: final performance", "",
+             f"Final score of a run: its mean per-step return over the last {fw} steps before the env's "
+             f"common end (the shortest run's last finished episode). IQM (25% trimmed mean) and "
+             f"probability of improvement P(X > Y) with {args.confidence:.0%} stratified-bootstrap "
+             f"percentile CIs ({args.reps} replicates).", ""]
+    means = {d.env: d.finals for d in envs}
+    for row in rows:
+        lines.append(f"## {row['env']}" + (f" (first {row['end']} steps)" if row["end"] else
+                                           " (scores min-max normalised per env over all its runs)"))
+        lines += ["", "| variant | runs | IQM [95% CI] | mean ± sd |", "|---|---|---|---|"]
+        for v, n, p, lo, hi in row["iqm"]:
+            finals = means.get(row["env"], {}).get(v)
+            if finals is None:
+                ms = "-"
+            else:
+                ms = f"{finals.mean():.4g} ± {finals.std(ddof=1) if len(finals) > 1 else 0:.3g}"
+            lines.append(f"| {v} | {n} | {p:.4g} [{lo:.4g}, {hi:.4g}] | {ms} |")
+        if row["poi"]:
+            lines += ["", "| comparison | runs | P(X > Y) [95% CI] |", "|---|---|---|"]
+            for x, y, nx, ny, p, lo, hi in row["poi"]:
+                lines.append(f"| {x} > {y} | {nx} vs {ny} | {p:.3f} [{lo:.3f}, {hi:.3f}] |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.strip().splitlines()[2:]))
+    p.add_argument("root", help="experiment folder (results/<experiment>)")
+    p.add_argument("--out", default=None, help="output folder (default <root>/plots)")
+    p.add_argument("--window", type=int, default=5000,
+                   help="moving-average window in env steps (thesis: 5000)")
+    p.add_argument("--final-window", type=int, default=None,
+                   help="steps of the final score (default --window)")
+    p.add_argument("--confidence", type=float, default=0.95)
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    p.add_argument("--points", type=int, default=1000, help="points per plotted curve")
+    p.add_argument("--panel-by", choices=("none", "algo"), default="none",
+                   help="algo: one panel per algorithm with a curve per override tag (as thesis Fig. 4.3)")
+    p.add_argument("--envs", nargs="+", help="only these envs (run-dir names)")
+    p.add_argument("--algos", nargs="+", help="only these algorithms")
+    p.add_argument("--compare", action="append", default=[], metavar="X:Y",
+                   help="extra P(X > Y) comparison of two variants (as labelled in the legend); repeatable")
+    p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    root = Path(args.root)
+    out = Path(args.out) if args.out else root / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    runs = load_runs(root)
+    if args.envs:
+        runs = [r for r in runs if r.env in args.envs or r.env.replace("/", "_") in args.envs]
+    if args.algos:
+        runs = [r for r in runs if r.algo in args.algos]
+    if not runs:
+        print(f"plot: no runs with finished episodes below {root}", file=sys.stderr)
+        return 1
+    title = (args.title if args.title is not None else root.resolve().name) + ": "
+    extra = [tuple(c.split(":", 1)) for c in args.compare]
+    envs = []
+    for env in sorted({r.env for r in runs}):
+        data = analyse_env(env, [r for r in runs if r.env == env], args.window,
+                           args.final_window or args.window, args.points)
+        envs.append(data)
+        print(f"wrote {plot_curves(data, out, args.window, args.confidence, args.panel_by, title)}")
+    rows = aggregate(envs, args.reps, args.confidence, extra)
+    print(f"wrote {plot_aggregates(rows, out, args.confidence, title)}")
+    (out / "summary.md").write_text(markdown(rows, envs, args, root.resolve().name))
+    print(f"wrote {out / 'summary.md'}")
+    with open(out / "final_scores.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env", "algo", "tag", "seed", "final_score", "steps_used", "run_dir"])
+        for data in envs:
+            for variant, vruns in data.runs.items():
+                for run, score in zip(vruns, data.finals[variant], strict=True):
+                    writer.writerow([run.env, run.algo, run.tag, run.seed, f"{score:.6g}", data.end,
+                                     run.run_dir])
+    print(f"wrote {out / 'final_scores.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""scripts/experiment.py: the grid, and for real: kill an experiment mid-run, re-run it, compare results.
+
+The integration tests run tiny DQN configs on CartPole with two worker processes (the reference agent;
+every agent keeps the same CLI and run-directory contract).
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "experiment.py"
+sys.path.insert(0, str(ROOT / "scripts"))
+import experiment  # noqa: E402
+
+TINY = ["--set", "buffer_size=400", "--set", "learning_starts=64", "--set", "batch_size=32",
+        "--set", "hidden_sizes=[16,16]", "--set", "target_update_interval=20",
+        "--set", "exploration_steps=200"]
+STEPS = 2500
+
+
+def test_parsing():
+    assert experiment.parse_seeds(3) == [0, 1, 2]
+    assert experiment.parse_seeds("3") == [0, 1, 2]
+    assert experiment.parse_seeds("2-4") == [2, 3, 4]
+    assert experiment.parse_seeds("1,5,7-8") == [1, 5, 7, 8]
+    assert experiment.parse_seeds([4, 9]) == [4, 9]
+    assert experiment.parse_grid_values("1,20,50") == [1, 20, 50]
+    assert experiment.parse_grid_values("[[64,64],[256]]") == [[64, 64], [256]]
+    assert experiment.parse_grid_values("mean,min_mean") == ["mean", "min_mean"]
+    assert experiment.parse_value("1e-3") == 1e-3 and experiment.parse_value("true") is True
+    assert experiment.parse_value("[16,16]") == [16, 16] and experiment.parse_value("single") == "single"
+    assert experiment.parse_assignment("learning-rate=3") == ("learning_rate", "3")
+    assert experiment.override_tag({"target_update_interval": 20, "hidden_sizes": [64, 64], "tau": 0.005}) \
+        == "target_update_interval=20,hidden_sizes=64-64,tau=0.005"
+    assert experiment.expand_grid({}) == [{}]
+    assert experiment.expand_grid({"a": [1, 2], "b": ["x", "y"]}) == [
+        {"a": 1, "b": "x"}, {"a": 1, "b": "y"}, {"a": 2, "b": "x"}, {"a": 2, "b": "y"}]
+
+
+def test_build_runs_dirs_and_order(tmp_path):
+    groups = [dict(algos=["dqn", "qrdqn"], envs=["cartpole", "dsac/CruiseControl-v0"], seeds=2,
+                   total_steps=100, overrides={"gamma": 0.9}, grid={"target_update_interval": [1, 20]})]
+    runs = experiment.build_runs(groups, "exp", tmp_path)
+    assert len(runs) == 2 * 2 * 2 * 2
+    assert [r.seed for r in runs[:8]] == [0] * 8  # seed-major: every config gets seed 0 first
+    dirs = {Path(r.run_dir).relative_to(tmp_path).as_posix() for r in runs}
+    assert "exp/cartpole/dqn/target_update_interval=1/seed0" in dirs
+    assert "exp/dsac_CruiseControl-v0/qrdqn/target_update_interval=20/seed1" in dirs
+    run = next(r for r in runs if r.run_dir.endswith("cartpole/qrdqn/target_update_interval=20/seed1"))
+    assert run.overrides == {"gamma": 0.9, "target_update_interval": 20} and run.seed == 1
+    # without a grid there is no tag level
+    plain = experiment.build_runs([dict(algos=["dqn"], envs=["cartpole"], seeds="3-4", total_steps=10)],
+                                  "e", tmp_path)
+    assert [Path(r.run_dir).relative_to(tmp_path).as_posix() for r in plain] == [
+        "e/cartpole/dqn/seed3", "e/cartpole/dqn/seed4"]
+    with pytest.raises(ValueError, match="seeds"):
+        experiment.build_runs([dict(algos=["dqn"], envs=["cartpole"], total_steps=10,
+                                    overrides={"seed": 1})], "e", tmp_path)
+
+
+def test_toml_file_with_groups(tmp_path):
+    path = tmp_path / "grid.toml"
+    path.write_text("""
+name = "stability"
+envs = ["cartpole"]
+seeds = 2
+total_steps = 1000
+[overrides]
+learning_starts = 100
+[[group]]
+algos = ["dqn", "qrdqn"]
+grid = { target_update_interval = [1, 100] }
+[[group]]
+algos = ["discrete_sac"]
+overrides = { tau = 0.01 }
+grid = { target_update_interval = [1, 2, 10] }
+""")
+    data = experiment.load_grid_file(path)
+    cli = dict(seeds=None, total_steps=500, overrides={"gamma": 0.5}, grid=None)
+    groups = experiment.groups_from(data, cli)
+    runs = experiment.build_runs(groups, data["name"], tmp_path)
+    assert len(runs) == 2 * (2 * 2 + 3)
+    assert all(r.total_steps == 500 for r in runs)  # the CLI value replaces the file's
+    sac = next(r for r in runs if r.algo == "discrete_sac")
+    assert sac.overrides == {"learning_starts": 100, "gamma": 0.5, "tau": 0.01, "target_update_interval": 1}
+    dqn = next(r for r in runs if r.algo == "dqn")
+    assert dqn.overrides == {"learning_starts": 100, "gamma": 0.5, "target_update_interval": 1}
+    # the same from JSON
+    (tmp_path / "grid.json").write_text(json.dumps({k: v for k, v in data.items()}))
+    assert experiment.load_grid_file(tmp_path / "grid.json") == data
+
+
+def test_a_different_config_in_an_existing_run_dir_is_refused(tmp_path):
+    spec = dict(algos=["dqn"], envs=["cartpole"], seeds=1, total_steps=10)
+    experiment.check_specs(experiment.build_runs([{**spec, "overrides": {"gamma": 0.9}}], "e", tmp_path))
+    # a larger step budget is the same run
+    experiment.check_specs(experiment.build_runs([{**spec, "total_steps": 99, "overrides": {"gamma": 0.9}}],
+                                                 "e", tmp_path))
+    with pytest.raises(SystemExit, match="hold other configs"):
+        experiment.check_specs(experiment.build_runs([{**spec, "overrides": {"gamma": 0.5}}], "e", tmp_path))
+
+
+def command(results: Path, name: str, *extra: str) -> list[str]:
+    return [sys.executable, str(SCRIPT), "--name", name, "--results", str(results), "--algos", "dqn",
+            "--envs", "cartpole", "--seeds", "2", "--total-steps", str(STEPS), "--checkpoint-every", "250",
+            "--eval-episodes", "1", "--workers", "2", "--no-progress", *TINY, *extra]
+
+
+def episodes(run_dir: Path) -> list[tuple[str, str, str]]:
+    """episodes.csv without its wall-clock column."""
+    with open(run_dir / "episodes.csv", newline="") as f:
+        return [tuple(row[:3]) for row in csv.reader(f)]
+
+
+def run_dirs(results: Path, name: str) -> list[Path]:
+    return [results / name / "cartpole" / "dqn" / f"seed{k}" for k in range(2)]
+
+
+def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
+    # 1. the reference: an uninterrupted experiment
+    subprocess.run(command(tmp_path, "ref"), check=True, timeout=300, cwd=ROOT)
+    reference = [episodes(d) for d in run_dirs(tmp_path, "ref")]
+    assert all(len(e) > 20 and int(e[-1][0]) <= STEPS for e in reference)
+    assert reference[0] != reference[1]  # the seeds differ
+
+    # 2. the same experiment, SIGKILLed (the launcher only, as `kill -9 <pid>` does) after a run has passed
+    #    a checkpoint and logged episodes after it
+    proc = subprocess.Popen(command(tmp_path, "cut"), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    dirs = run_dirs(tmp_path, "cut")
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if any((d / "checkpoint.pt").exists() and experiment.last_step(d) >= 1000 for d in dirs):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "finished before it could be killed: " + proc.stdout.read().decode()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    # its workers die with it (PR_SET_PDEATHSIG): each run dir's lock is free again
+    for d in dirs:
+        with open(d / ".lock", "w") as lock:
+            for _ in range(200):
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    time.sleep(0.05)
+            else:
+                pytest.fail(f"a worker of the killed experiment still holds {d}")
+    interrupted = [d for d in dirs if not (d / "done.json").exists()]
+    assert interrupted, "no run was interrupted"
+    partial_steps = {d: experiment.last_step(d) for d in interrupted}
+
+    # 3. re-run: finished runs are skipped, interrupted ones resume from their checkpoint
+    out = subprocess.run(command(tmp_path, "cut"), check=True, timeout=300, cwd=ROOT, capture_output=True,
+                         text=True).stdout
+    assert "2 runs" in out or "1 runs" in out
+    resumed = [d for d in interrupted if "resuming" in (d / "run.log").read_text()]
+    assert resumed, f"no run resumed from a checkpoint (steps at the kill: {partial_steps})"
+    assert [episodes(d) for d in dirs] == reference
+
+    # 4. a third launch skips everything and touches nothing
+    mtimes = [(d / "episodes.csv").stat().st_mtime_ns for d in dirs]
+    out = subprocess.run(command(tmp_path, "cut"), check=True, timeout=120, cwd=ROOT, capture_output=True,
+                         text=True).stdout
+    assert "0 runs done, 2 skipped" in out
+    assert [(d / "episodes.csv").stat().st_mtime_ns for d in dirs] == mtimes
+
+
+def test_failed_run_is_reported_and_the_others_finish(tmp_path):
+    cmd = [sys.executable, str(SCRIPT), "--name", "bad", "--results", str(tmp_path), "--algos", "dqn",
+           "--envs", "cartpole", "pendulum", "--total-steps", "300", "--checkpoint-every", "100",
+           "--eval-episodes", "1", "--workers", "2", "--no-progress", *TINY]
+    proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert "1 runs done, 0 skipped (already done), 1 failed" in proc.stdout
+    assert "pendulum" in proc.stdout and "Discrete action space" in proc.stdout
+    assert (tmp_path / "bad" / "cartpole" / "dqn" / "seed0" / "done.json").exists()
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher(tmp_path):
+    """--launcher submitit through submitit's local executor (no Slurm here): same futures, same run dirs."""
+    pytest.importorskip("submitit")
+    cmd = command(tmp_path, "sub", "--launcher", "submitit", "--submitit-cluster", "local", "--poll-s", "1")
+    cmd[cmd.index("--seeds") + 1] = "1"
+    proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    run_dir = tmp_path / "sub" / "cartpole" / "dqn" / "seed0"
+    assert (run_dir / "done.json").exists()
+    ref_cmd = command(tmp_path, "ref")
+    ref_cmd[ref_cmd.index("--seeds") + 1] = "1"
+    subprocess.run(ref_cmd, check=True, timeout=300, cwd=ROOT)
+    assert episodes(run_dir) == episodes(tmp_path / "ref" / "cartpole" / "dqn" / "seed0")

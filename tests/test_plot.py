@@ -1,0 +1,155 @@
+"""scripts/plot.py: the pure functions against hand-computed values, and the figures of a fake experiment."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+import plot  # noqa: E402
+
+
+def test_expand_to_steps():
+    # episode 1 ends at step 2 with return 10, episode 2 at step 5 with return 20 (the thesis's example)
+    np.testing.assert_array_equal(plot.expand_to_steps([2, 5], [10, 20]), [10, 10, 20, 20, 20])
+    np.testing.assert_array_equal(plot.expand_to_steps([20, 50], [2, 3]), [2] * 20 + [3] * 30)
+    assert len(plot.expand_to_steps([], [])) == 0
+    with pytest.raises(ValueError):
+        plot.expand_to_steps([5, 5], [1, 2])  # not increasing
+    with pytest.raises(ValueError):
+        plot.expand_to_steps([1, 2], [1])
+
+
+def test_moving_average_trailing_with_partial_start():
+    np.testing.assert_allclose(plot.moving_average([1, 2, 3, 4, 5], 2), [1, 1.5, 2.5, 3.5, 4.5])
+    np.testing.assert_allclose(plot.moving_average([1, 2, 3, 4, 5], 3), [1, 1.5, 2, 3, 4])
+    np.testing.assert_allclose(plot.moving_average([3, 1], 1), [3, 1])
+    np.testing.assert_allclose(plot.moving_average([2, 4, 6], 100), [2, 3, 4])
+    x = np.random.default_rng(0).normal(size=300)
+    brute = [x[max(0, t - 49):t + 1].mean() for t in range(300)]
+    np.testing.assert_allclose(plot.moving_average(x, 50), brute, atol=1e-12)
+    with pytest.raises(ValueError):
+        plot.moving_average([1.0], 0)
+
+
+def test_mean_ci_student_t():
+    # two runs: mean [2, 3], sd sqrt(2), se 1, t_{0.975, 1} = 12.7062
+    mean, lo, hi = plot.mean_ci([[1, 2], [3, 4]])
+    np.testing.assert_allclose(mean, [2, 3])
+    np.testing.assert_allclose(hi - mean, [12.7062, 12.7062], atol=1e-3)
+    np.testing.assert_allclose(mean - lo, [12.7062, 12.7062], atol=1e-3)
+    # one run: no interval
+    mean, lo, hi = plot.mean_ci([[5.0, 6.0]])
+    np.testing.assert_array_equal(lo, mean)
+    np.testing.assert_array_equal(hi, mean)
+
+
+def test_iqm():
+    assert plot.iqm(np.arange(1, 9)) == 4.5             # drop 2 from each end: mean(3, 4, 5, 6)
+    assert plot.iqm(np.arange(1, 11)) == 5.5            # n=10: drop floor(2.5) = 2: mean(3..8)
+    assert plot.iqm([1, 2, 3]) == 2.0                   # n=3: nothing dropped
+    assert plot.iqm([[1, 100], [2, 3]]) == 2.5          # tasks pooled: [1, 2, 3, 100] -> mean(2, 3)
+    x = np.random.default_rng(1).normal(size=37)
+    from scipy import stats
+
+    assert plot.iqm(x) == pytest.approx(stats.trim_mean(x, 0.25))
+
+
+def test_probability_of_improvement():
+    assert plot.probability_of_improvement([1, 2, 3], [2]) == 0.5
+    # 3 > 1, 3 > 2, 3 = 3 (one half), 4 > each: (2.5 + 3) / 6
+    assert plot.probability_of_improvement([3, 4], [1, 2, 3]) == pytest.approx(5.5 / 6)
+    assert plot.probability_of_improvement([0, 0], [1, 1]) == 0.0
+    # two tasks: mean of the per-task probabilities (1 and 0)
+    assert plot.probability_of_improvement([[5], [6]], [[1], [2]]) == 1.0
+    assert plot.probability_of_improvement([np.array([5.0]), np.array([0.0])],
+                                           [np.array([1.0]), np.array([1.0])]) == 0.5
+
+
+def test_stratified_bootstrap_ci():
+    # identical scores: every replicate equals the point estimate
+    assert plot.stratified_bootstrap_ci(plot.iqm, np.full(6, 3.0), reps=50) == (3.0, 3.0, 3.0)
+    # the interval holds the point estimate and shrinks with more runs
+    rng = np.random.default_rng(0)
+    small = rng.normal(size=8)
+    big = rng.normal(size=200)
+    p1, lo1, hi1 = plot.stratified_bootstrap_ci(plot.iqm, small, reps=500)
+    p2, lo2, hi2 = plot.stratified_bootstrap_ci(plot.iqm, big, reps=500)
+    assert lo1 <= p1 <= hi1 and lo2 <= p2 <= hi2
+    assert hi2 - lo2 < hi1 - lo1
+    # stratified: a task whose runs all agree contributes no variance; separated sets give P = 1 always
+    p, lo, hi = plot.stratified_bootstrap_ci(plot.probability_of_improvement, [np.arange(5) + 10.0],
+                                             [np.arange(5) * 1.0], reps=100)
+    assert (p, lo, hi) == (1.0, 1.0, 1.0)
+
+
+def test_final_score_and_counterparts():
+    per_step = np.array([1.0, 1.0, 2.0, 2.0, 4.0])
+    assert plot.final_score(per_step, end=5, window=2) == 3.0
+    assert plot.final_score(per_step, end=4, window=3) == pytest.approx(5 / 3)
+    assert plot.counterpart("qrdqn") == "dqn" and plot.counterpart("iqn") == "dqn"
+    assert plot.counterpart("qrsac", "QRSAC") == "sac"
+    assert plot.counterpart("iqnsac", "DiscreteIQNSAC") == "discrete_sac"
+    assert plot.counterpart("sac") is None and plot.counterpart("dqn") is None
+
+
+def _fake_run(root: Path, env: str, algo: str, seed: int, episodes, tag: str = "", agent: str | None = None):
+    run_dir = root / env / algo / tag / f"seed{seed}" if tag else root / env / algo / f"seed{seed}"
+    run_dir.mkdir(parents=True)
+    with open(run_dir / "episodes.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", "return", "length", "time"])
+        step = 0
+        for length, ret in episodes:
+            step += length
+            writer.writerow([step, ret, length, 0.0])
+    (run_dir / "config.json").write_text(json.dumps({"agent": agent or algo.upper(), "seed": seed}))
+    return run_dir
+
+
+def test_plot_cli_on_a_fake_experiment(tmp_path):
+    root = tmp_path / "exp"
+    for seed in range(4):
+        # dqn returns 10 per episode; qrdqn better (20 + seed); iqn equal to dqn; a different length run
+        _fake_run(root, "cartpole", "dqn", seed, [(10, 10.0)] * 30)
+        _fake_run(root, "cartpole", "qrdqn", seed, [(10, 20.0 + seed)] * 31)
+        _fake_run(root, "cartpole", "iqn", seed, [(10, 10.0)] * 30)
+        _fake_run(root, "pendulum", "sac", seed, [(20, -100.0 - seed)] * 10, tag="tau=0.01")
+        _fake_run(root, "pendulum", "qrsac", seed, [(20, -50.0)] * 10, tag="tau=0.01", agent="QRSAC")
+    assert plot.main([str(root), "--window", "50", "--reps", "200"]) == 0
+    out = root / "plots"
+    for name in ("curves_cartpole.png", "curves_pendulum.png", "aggregates.png", "summary.md",
+                 "final_scores.csv"):
+        assert (out / name).stat().st_size > 0, name
+    summary = (out / "summary.md").read_text()
+    assert "## cartpole (first 300 steps)" in summary          # common end: the shorter dqn runs
+    assert "| dqn | 4 | 10 [10, 10] |" in summary
+    assert "| qrdqn > dqn | 4 vs 4 | 1.000 [1.000, 1.000] |" in summary
+    assert "| iqn > dqn | 4 vs 4 | 0.500 [0.500, 0.500] |" in summary
+    assert "| qrsac [tau=0.01] > sac [tau=0.01] | 4 vs 4 | 1.000" in summary
+    assert "## all 2 envs" not in summary                       # no variant is in both envs
+    rows = list(csv.DictReader(open(out / "final_scores.csv")))
+    assert len(rows) == 20
+    qrdqn = sorted(float(r["final_score"]) for r in rows if r["algo"] == "qrdqn")
+    assert qrdqn == [20.0, 21.0, 22.0, 23.0]
+    # --panel-by algo draws one panel per algorithm
+    assert plot.main([str(root), "--window", "50", "--reps", "50", "--panel-by", "algo", "--envs", "pendulum",
+                      "--out", str(tmp_path / "p2")]) == 0
+    assert (tmp_path / "p2" / "curves_pendulum.png").exists()
+
+
+def test_overall_row_with_several_envs(tmp_path):
+    root = tmp_path / "exp"
+    for seed in range(3):
+        for env, scale in (("a", 1.0), ("b", 100.0)):
+            _fake_run(root, env, "dqn", seed, [(5, scale * seed)] * 4)
+            _fake_run(root, env, "qrdqn", seed, [(5, scale * (seed + 5))] * 4)
+    assert plot.main([str(root), "--window", "5", "--reps", "100"]) == 0
+    summary = (root / "plots" / "summary.md").read_text()
+    assert "## all 2 envs (scores min-max normalised per env over all its runs)" in summary
+    assert "| qrdqn > dqn | 6 vs 6 | 1.000" in summary

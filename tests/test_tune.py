@@ -1,0 +1,194 @@
+"""scripts/tune.py: search spaces, pruning, and for real: two worker processes on one sqlite study."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import optuna
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "tune.py"
+sys.path.insert(0, str(ROOT / "scripts"))
+import tune  # noqa: E402
+
+TINY = ["--set", "buffer_size=400", "--set", "learning_starts=64", "--set", "batch_size=32",
+        "--set", "hidden_sizes=[16,16]", "--set", "exploration_steps=200"]
+
+
+def command(storage: str, out: Path, n_trials: int, *extra: str) -> list[str]:
+    return [sys.executable, str(SCRIPT), "--algo", "dqn", "--env", "cartpole", "--n-trials", str(n_trials),
+            "--total-steps", "300", "--eval-every", "100", "--eval-episodes", "1", "--storage", storage,
+            "--out", str(out), "--pruner-startup-trials", "1", "--quiet", *TINY, *extra]
+
+
+def test_every_algorithm_has_a_search_space():
+    assert set(tune.SEARCH_SPACES) == {"dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac"}
+
+
+@pytest.mark.parametrize("algo", sorted(tune.SEARCH_SPACES))
+def test_search_spaces_sample_and_respect_fixed_fields(algo):
+    discrete = SimpleNamespace(action_space=gym.spaces.Discrete(4))
+    box = SimpleNamespace(action_space=gym.spaces.Box(-1, 1, (3,)))
+    for env in (discrete, box):
+        study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+        trial = study.ask()
+        s = tune.Space(trial, fixed={"learning_rate": 0.123, "gamma": 0.5})
+        tune.SEARCH_SPACES[algo](s, env)
+        assert "learning_rate" not in s.config and "gamma" not in s.config  # fixed: not searched
+        assert "learning_rate" not in trial.params and "gamma" not in trial.params
+        assert json.loads(json.dumps(s.config)) == s.config  # JSON-able
+        if "target_entropy" in s.config:
+            if env is discrete:
+                assert 0 < s.config["target_entropy"] <= 0.98 * math.log(4)
+            else:
+                assert -4.0 * 3 <= s.config["target_entropy"] <= -0.25 * 3
+    if algo in ("qrdqn", "qrsac"):
+        assert "n_quantiles" in s.config
+    if algo in ("iqn", "iqnsac"):
+        iqn_fields = {"num_tau_samples", "num_tau_prime_samples", "num_quantile_samples", "embedding_dim"}
+        assert iqn_fields <= set(s.config)
+
+
+def test_layers_from_width_and_depth():
+    trial = optuna.trial.FixedTrial({"hidden_sizes_width": 64, "hidden_sizes_depth": 3})
+    s = tune.Space(trial, fixed={})
+    assert s.layers("hidden_sizes") == [64, 64, 64]
+    assert tune.Space(trial, fixed={"hidden_sizes": [8]}).layers("hidden_sizes") == [8]
+
+
+def test_agent_class():
+    from dsac.dqn import DQN
+
+    assert tune.agent_class("dqn", gym.make("CartPole-v1")) is DQN
+
+
+def test_pruning_on_intermediate_evaluations(tmp_path, monkeypatch):
+    """Trial 0 evaluates to 100; later trials to 0 and are pruned at their first report (median 100)."""
+    from dsac.dqn import DQN
+
+    calls = []
+
+    def fake_evaluate(self, n_episodes=10, seed=None):
+        calls.append(self.num_timesteps)
+        return np.full(n_episodes, 100.0 if len(calls) <= 3 else 0.0)
+
+    monkeypatch.setattr(DQN, "evaluate", fake_evaluate)
+    storage = f"sqlite:///{tmp_path / 'p.db'}"
+    args = tune.build_parser().parse_args(command(storage, tmp_path / "out", 3, "--objective", "final")[2:])
+    tune.run_worker(args)
+    study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+    states = [t.state for t in sorted(study.trials, key=lambda t: t.number)]
+    assert states == [optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED,
+                      optuna.trial.TrialState.PRUNED]
+    assert calls[:3] == [100, 200, 300]  # evaluated every --eval-every steps from the learn callback
+    assert study.trials[0].intermediate_values == {100: 100.0, 200: 100.0, 300: 100.0}
+    assert study.best_value == 100.0
+    best = json.loads((tmp_path / "out" / "best.json").read_text())
+    assert best == study.best_trial.user_attrs["config"] and "seed" not in best
+    assert best["hidden_sizes"] == [16, 16] and best["buffer_size"] == 400
+
+
+@pytest.fixture(scope="module")
+def two_worker_study(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("tune")
+    storage = f"sqlite:///{tmp / 'tune.db'}"
+    out = tmp / "out"
+    procs = [subprocess.Popen(command(storage, out, 3), cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    for p, text in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, text
+    return storage, out, outputs
+
+
+def test_two_workers_share_one_study_without_duplicates(two_worker_study):
+    storage, out, _ = two_worker_study
+    study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+    numbers = [t.number for t in study.trials]
+    assert sorted(numbers) == list(range(6))  # 2 workers x 3 trials, distinct numbers
+    assert len({t._trial_id for t in study.trials}) == 6
+    ok = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    assert all(t.state in ok for t in study.trials), [t.state for t in study.trials]
+    assert all(t.user_attrs["config"]["buffer_size"] == 400 for t in study.trials)
+    assert (out / "best.json").exists() and (out / "trials.csv").exists()
+
+    # resumable: a new worker joins the same study and adds its trials
+    subprocess.run(command(storage, out, 1), cwd=ROOT, check=True, timeout=300, capture_output=True)
+    study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+    assert sorted(t.number for t in study.trials) == list(range(7))
+
+
+def test_best_json_is_accepted_by_the_agent_cli(two_worker_study, tmp_path):
+    _, out, _ = two_worker_study
+    best = json.loads((out / "best.json").read_text())
+    subprocess.run([sys.executable, "-m", "dsac.dqn", "--env", "cartpole", "--config", str(out / "best.json"),
+                    "--total-steps", "150", "--run-dir", str(tmp_path / "run"), "--eval-episodes", "1",
+                    "--seed", "3", "--no-progress"], cwd=ROOT, check=True, timeout=120, capture_output=True)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["seed"] == 3
+    for key, value in best.items():
+        assert config[key] == value, key
+
+
+def test_a_killed_worker_is_resumed(tmp_path):
+    """SIGKILL a worker mid-trial: the next worker marks the stale trial FAIL and reruns its parameters."""
+    import signal
+    import time
+
+    storage = f"sqlite:///{tmp_path / 'crash.db'}"
+    beat = ["--heartbeat-s", "1", "--grace-s", "2"]
+    long_trial = command(storage, tmp_path / "out", 1, *beat)
+    long_trial[long_trial.index("--total-steps") + 1] = "1000000"
+    proc = subprocess.Popen(long_trial, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    running = []
+    while time.time() < deadline and not running:
+        time.sleep(0.2)
+        try:
+            study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+            running = study.get_trials(states=(optuna.trial.TrialState.RUNNING,))
+        except Exception:  # noqa: BLE001 - the study is not created yet
+            pass
+    assert running, "the worker never started a trial"
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    time.sleep(2.5)  # past the grace period
+    subprocess.run(command(storage, tmp_path / "out", 1, *beat), cwd=ROOT, check=True, timeout=300,
+                   capture_output=True)
+    study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+    trials = sorted(study.trials, key=lambda t: t.number)
+    assert [t.state for t in trials][0] == optuna.trial.TrialState.FAIL
+    assert trials[1].state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    assert trials[1].params == trials[0].params  # the failed trial's parameters, tried again
+    assert len(trials) == 2
+
+
+@pytest.mark.parametrize("algo", sorted(tune.SEARCH_SPACES))
+def test_search_spaces_fit_the_agents_configs(algo):
+    """With the agent's config fields known, every searched field is one of them (for both action spaces)."""
+    import importlib
+
+    try:
+        importlib.import_module(f"dsac.{algo}")
+    except ImportError:
+        pytest.skip(f"dsac.{algo} is not written yet")
+    for env in (gym.make("CartPole-v1"), gym.make("Pendulum-v1")):
+        try:
+            cls = tune.agent_class(algo, env)
+        except ValueError:
+            continue  # a module with agents of one action space only
+        fields = tune.config_fields(cls)
+        assert fields, cls
+        s = tune.Space(optuna.create_study().ask(), {}, fields)
+        tune.SEARCH_SPACES[algo](s, env)
+        assert s.config and set(s.config) <= fields, (cls.__name__, set(s.config) - fields)
+        assert "learning_rate" in s.config
