@@ -13,6 +13,22 @@ _AGENTS = {
     "ReplayBuffer": "dsac.buffer",
     "DQN": "dsac.dqn",
     "DQNConfig": "dsac.dqn",
+    "SAC": "dsac.sac",
+    "SACConfig": "dsac.sac",
+    "DiscreteSAC": "dsac.discrete_sac",
+    "DiscreteSACConfig": "dsac.discrete_sac",
+    "QRDQN": "dsac.qrdqn",
+    "QRDQNConfig": "dsac.qrdqn",
+    "IQN": "dsac.iqn",
+    "IQNConfig": "dsac.iqn",
+    "QRSAC": "dsac.qrsac",
+    "QRSACConfig": "dsac.qrsac",
+    "DiscreteQRSAC": "dsac.qrsac",
+    "DiscreteQRSACConfig": "dsac.qrsac",
+    "IQNSAC": "dsac.iqnsac",
+    "IQNSACConfig": "dsac.iqnsac",
+    "DiscreteIQNSAC": "dsac.iqnsac",
+    "DiscreteIQNSACConfig": "dsac.iqnsac",
 }
 
 __all__ = sorted(_AGENTS)

@@ -41,7 +41,104 @@ def dqn_pair(steps: int):
     return ours, theirs, "CartPole-v1"
 
 
-PAIRS = {"dqn": dqn_pair}
+def _sb3_qrdqn(steps: int, seed: int):
+    """sb3-contrib QR-DQN with thesis Table A.2's settings (C = 100), no gradient clipping."""
+    import gymnasium as gym
+    from sb3_contrib import QRDQN as SB3QRDQN
+
+    return SB3QRDQN(
+        "MlpPolicy", gym.make("CartPole-v1"), learning_rate=2.5e-4, buffer_size=10_000,
+        learning_starts=257, batch_size=256, gamma=0.99, train_freq=1, gradient_steps=1,
+        target_update_interval=100, exploration_initial_eps=1.0, exploration_final_eps=0.05,
+        exploration_fraction=min(1.0, 5000 / steps), max_grad_norm=1e10,
+        policy_kwargs=dict(net_arch=[128, 128], n_quantiles=25), seed=seed, device="cpu", verbose=0,
+    )
+
+
+def qrdqn_pair(steps: int):
+    """QR-DQN, thesis Table A.2 on CartPole-v1 (25 quantiles), against sb3-contrib QR-DQN, same settings."""
+    from dsac import QRDQN
+
+    def ours(seed):
+        return QRDQN("cartpole", seed=seed)
+
+    return ours, lambda seed: _sb3_qrdqn(steps, seed), "CartPole-v1"
+
+
+def iqn_pair(steps: int):
+    """IQN, thesis Table A.3 on CartPole-v1 (N = N' = K = 25). SB3 has no IQN: the reference column is
+    sb3-contrib's QR-DQN with the shared settings (Table A.2), a yardstick, not a like-for-like pair."""
+    from dsac import IQN
+
+    def ours(seed):
+        return IQN("cartpole", seed=seed)
+
+    return ours, lambda seed: _sb3_qrdqn(steps, seed), "CartPole-v1"
+
+
+def sac_pair(steps: int, precision: str = "fp32"):
+    """SAC, pendulum preset (SB3's usual settings, 256-256 nets, batch 256), against SB3 SAC.
+
+    Both start the gradient steps at step 256 (dsac's buffer samples a batch only once it holds one)."""
+    import math
+
+    from stable_baselines3 import SAC as SB3SAC
+
+    from dsac import SAC
+
+    def ours(seed):
+        return SAC("pendulum", seed=seed, learning_starts=256, precision=precision)
+
+    def theirs(seed):
+        import gymnasium as gym
+
+        return SB3SAC(
+            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000, learning_starts=256,
+            batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto_1.0",
+            target_entropy=-1.0, policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0,
+        )
+
+    assert math.isclose(SAC("pendulum").target_entropy - math.log(2.0), -1.0)  # the same target on [-1, 1]
+    return ours, theirs, "Pendulum-v1"
+
+
+def sac_bf16_pair(steps: int):
+    """As `sac`, with dsac's bf16 autocast updates (`precision="bf16"`)."""
+    return sac_pair(steps, precision="bf16")
+
+
+def qrsac_pair(steps: int, precision: str = "fp32"):
+    """QRSAC, pendulum preset (truncate:2, 2 critics of 25 quantiles, 256-256 nets, batch 256), against
+    sb3-contrib TQC with the same settings. Both start the gradient steps at step 256."""
+    from sb3_contrib import TQC
+
+    from dsac import QRSAC
+
+    def ours(seed):
+        return QRSAC("pendulum", seed=seed, learning_starts=256, critic_rule="truncate:2", n_critics=2,
+                     n_quantiles=25, actor_hidden_sizes=(256, 256), critic_hidden_sizes=(256, 256),
+                     precision=precision)
+
+    def theirs(seed):
+        import gymnasium as gym
+
+        return TQC(
+            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000, learning_starts=256,
+            batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto_1.0",
+            target_entropy=-1.0, top_quantiles_to_drop_per_net=2,
+            policy_kwargs=dict(net_arch=[256, 256], n_critics=2, n_quantiles=25), seed=seed, device="cpu", verbose=0,
+        )
+
+    return ours, theirs, "Pendulum-v1"
+
+
+def qrsac_bf16_pair(steps: int):
+    """The qrsac pair with dsac's updates under bf16 autocast (fp32 master weights and losses)."""
+    return qrsac_pair(steps, precision="bf16")
+
+
+PAIRS = {"dqn": dqn_pair, "sac": sac_pair, "sac-bf16": sac_bf16_pair, "qrsac": qrsac_pair,
+         "qrsac-bf16": qrsac_bf16_pair, "qrdqn": qrdqn_pair, "iqn": iqn_pair}
 
 
 def time_learn(model, steps: int) -> float:

@@ -20,10 +20,26 @@ import dsac
 
 TINY_DQN = dict(buffer_size=400, learning_starts=64, batch_size=32, hidden_sizes=(16, 16),
                 target_update_interval=20, exploration_steps=200)
+TINY_SAC = dict(buffer_size=400, learning_starts=64, batch_size=32, actor_hidden_sizes=(16, 16),
+                critic_hidden_sizes=(16, 16))
+TINY_IQNSAC = dict(buffer_size=400, learning_starts=64, batch_size=32, actor_hidden_sizes=(16, 16),
+                   embedding_dim=16, state_hidden_sizes=(16,), final_hidden_sizes=(16,), num_tau_samples=8,
+                   num_tau_prime_samples=8, num_quantile_samples=8)
 
 # class name -> (env, tiny overrides, env with an unsupported action space, module)
 CASES: dict[str, tuple[str, dict, str, str]] = {
     "DQN": ("cartpole", TINY_DQN, "pendulum", "dsac.dqn"),
+    "SAC": ("pendulum", TINY_SAC, "cartpole", "dsac.sac"),
+    "DiscreteSAC": ("cartpole", TINY_SAC, "pendulum", "dsac.discrete_sac"),
+    "QRDQN": ("cartpole", {**TINY_DQN, "n_quantiles": 8}, "pendulum", "dsac.qrdqn"),
+    "IQN": ("cartpole", dict(buffer_size=400, learning_starts=64, batch_size=32, target_update_interval=20,
+                             exploration_steps=200, embedding_dim=16, state_hidden_sizes=(16,),
+                             tau_hidden_sizes=(16,), num_tau_samples=8, num_tau_prime_samples=8,
+                             num_quantile_samples=8), "pendulum", "dsac.iqn"),
+    "QRSAC": ("pendulum", {**TINY_SAC, "n_quantiles": 8}, "cartpole", "dsac.qrsac"),
+    "DiscreteQRSAC": ("cartpole", {**TINY_SAC, "n_quantiles": 8}, "pendulum", "dsac.qrsac"),
+    "IQNSAC": ("pendulum", TINY_IQNSAC, "cartpole", "dsac.iqnsac"),
+    "DiscreteIQNSAC": ("cartpole", TINY_IQNSAC, "pendulum", "dsac.iqnsac"),
 }
 
 AGENTS = sorted(name for name in dsac.__all__ if name in CASES)
@@ -198,7 +214,7 @@ def test_cli_run_dir_and_resume(name, tmp_path):
         flags.append("--" + key.replace("_", "-"))
         flags += [str(v) for v in value] if isinstance(value, tuple) else [str(value)]
     base = [sys.executable, "-m", module, "--env", env, "--run-dir", str(run_dir), "--no-progress",
-            "--checkpoint-every", "100", "--eval-episodes", "1", *flags]
+            "--checkpoint-every", "100", "--eval-episodes", "1", "--threads", "1", *flags]
     out = subprocess.run([*base, "--total-steps", "300"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "final evaluation return" in out.stdout

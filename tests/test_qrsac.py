@@ -1,0 +1,278 @@
+"""QRSAC and Discrete QRSAC: the pure losses, the critic rules, presets, CLI dispatch; learning (slow)."""
+
+import itertools
+import math
+import statistics
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from dsac import QRSAC, DiscreteQRSAC, qrsac
+from dsac.qrsac import (
+    combine_target_atoms,
+    critic_mean,
+    discrete_quantile_critic_loss,
+    parse_critic_rule,
+    quantile_critic_loss,
+    quantile_huber_loss,
+    quantile_midpoints,
+    quantile_soft_target,
+    weighted_quantile_huber_loss,
+)
+
+TINY = dict(buffer_size=500, learning_starts=64, batch_size=32, actor_hidden_sizes=(16, 16),
+            critic_hidden_sizes=(16, 16), n_quantiles=8)
+
+
+# -- critic rules --------------------------------------------------------------------------------------
+
+
+def test_truncate_drops_exactly_the_top_k_times_n_critics_pooled_atoms():
+    # K = 2 critics, B = 1, M = 4 atoms each; pooled: 1 2 3 4 5 6 7 8 (unsorted inside the critics)
+    atoms = torch.tensor([[[8.0, 1.0, 5.0, 3.0]], [[2.0, 7.0, 4.0, 6.0]]])  # (2, 1, 4)
+    # k = 1 per critic: drop the top k * K = 2 pooled atoms (8 and 7)
+    assert combine_target_atoms(atoms, "truncate", 1).tolist() == [[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]]
+    # k = 3: drop the top 6, keep 1 and 2
+    assert combine_target_atoms(atoms, "truncate", 3).tolist() == [[1.0, 2.0]]
+    # k = 0: all 8, sorted
+    assert combine_target_atoms(atoms, "truncate", 0).tolist() == [[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]]
+    # per (s', a'') in the discrete shape (K, B, A, M): each action is pooled on its own
+    discrete = torch.stack([atoms[:, 0], atoms[:, 0] * 10], dim=1).unsqueeze(1)  # (2, 1, 2, 4)
+    out = combine_target_atoms(discrete, "truncate", 1)
+    assert out.shape == (1, 2, 6)
+    assert out[0, 1].tolist() == [10.0, 20.0, 30.0, 40.0, 50.0, 60.0]
+    with pytest.raises(ValueError):
+        combine_target_atoms(atoms, "truncate", 4)
+
+
+def test_min_mean_takes_the_whole_vector_of_the_lower_mean_critic():
+    atoms = torch.tensor([[[0.0, 10.0], [5.0, 5.0]], [[1.0, 2.0], [9.0, 9.0]]])  # (K=2, B=2, M=2)
+    # sample 0: means 5 vs 1.5 -> critic 1; sample 1: means 5 vs 9 -> critic 0 (no per-quantile minimum)
+    assert combine_target_atoms(atoms, "min_mean").tolist() == [[1.0, 2.0], [5.0, 5.0]]
+    assert combine_target_atoms(atoms[:1], "single").tolist() == atoms[0].tolist()
+    q = torch.tensor([[1.0, 4.0], [3.0, 2.0]])  # (K, B) means
+    assert critic_mean(q, "min_mean").tolist() == [1.0, 2.0]
+    assert critic_mean(q, "truncate").tolist() == [2.0, 3.0]
+    assert critic_mean(q[:1], "single").tolist() == [1.0, 4.0]
+
+
+def test_parse_critic_rule_and_agent_errors():
+    assert parse_critic_rule("single") == ("single", 0)
+    assert parse_critic_rule("truncate:3") == ("truncate", 3)
+    for bad in ("twin", "truncate:", "truncate:-1", "truncate:1.5", "min"):
+        with pytest.raises(ValueError):
+            parse_critic_rule(bad)
+    for name, env in (("QRSAC", "pendulum"), ("DiscreteQRSAC", "cartpole")):
+        cls = getattr(qrsac, name)
+        for bad in (dict(critic_rule="single", n_critics=2), dict(critic_rule="min_mean", n_critics=1),
+                    dict(critic_rule="truncate:8", n_critics=2), dict(critic_rule="nope"), dict(n_quantiles=0),
+                    dict(kappa=-1.0), dict(tau=0.0), dict(tau_pi=1.5), dict(alpha=0.0)):
+            with pytest.raises(ValueError, match=name):
+                cls(env, **{**TINY, **bad})
+    with pytest.raises(ValueError, match="DiscreteQRSAC.*discrete_target"):
+        DiscreteQRSAC("cartpole", **TINY, discrete_target="max")
+    with pytest.raises(ValueError, match="DiscreteQRSAC.*target_entropy"):
+        DiscreteQRSAC("cartpole", **TINY, target_entropy=0.7)  # >= log 2
+    with pytest.raises(TypeError, match="QRSAC"):
+        QRSAC("pendulum", discrete_target="mixture")  # a discrete-only field
+
+
+# -- losses --------------------------------------------------------------------------------------------
+
+
+def test_weighted_loss_with_uniform_weights_is_the_quantile_huber_loss():
+    current = torch.tensor([[0.0, 1.0, 2.0]])
+    target = torch.tensor([[0.5, 3.0, -1.0, 1.0]])
+    taus = quantile_midpoints(3)
+    golden = quantile_huber_loss(current, target, taus, 1.0)
+    assert golden.item() == pytest.approx(0.895833, abs=1e-6)  # the QR-DQN issue's golden value
+    weighted = weighted_quantile_huber_loss(current, target, torch.full((1, 4), 0.25), taus, 1.0)
+    assert weighted.item() == pytest.approx(golden.item(), abs=1e-6)
+    g = torch.Generator().manual_seed(0)
+    cur = torch.randn(5, 7, generator=g, requires_grad=True)
+    tgt = torch.randn(5, 9, generator=g)
+    for kappa in (0.0, 0.5, 1.0, 2.0):
+        a = quantile_huber_loss(cur, tgt, quantile_midpoints(7), kappa)
+        b = weighted_quantile_huber_loss(cur, tgt, torch.full((5, 9), 1 / 9), quantile_midpoints(7), kappa)
+        assert a.item() == pytest.approx(b.item(), rel=1e-5)
+        ga, = torch.autograd.grad(a, cur)
+        gb, = torch.autograd.grad(b, cur)
+        assert torch.allclose(ga, gb, atol=1e-6)
+
+
+def test_mixture_loss_equals_the_expectation_of_the_sampled_loss():
+    """The weighted ('mixture') loss is E over a''_b ~ pi(. | s'_b), independently per b, of the sampled loss."""
+    g = torch.Generator().manual_seed(3)
+    k, b, a, n, m = 2, 2, 3, 4, 5
+    current = torch.randn(k, b, n, generator=g, requires_grad=True)
+    atoms = torch.randn(b, a, m, generator=g) * 3
+    probs = torch.softmax(torch.randn(b, a, generator=g), dim=1)
+    taus = quantile_midpoints(n)
+    mixture = discrete_quantile_critic_loss(current, atoms, probs, taus, 1.0)
+    expected = torch.zeros(())
+    for combo in itertools.product(range(a), repeat=b):  # every joint draw of (a''_0, a''_1)
+        weight = probs[0, combo[0]] * probs[1, combo[1]]
+        sampled = discrete_quantile_critic_loss(current, atoms, probs, taus, 1.0, torch.tensor(combo))
+        expected = expected + weight * sampled
+    assert mixture.item() == pytest.approx(expected.item(), rel=1e-5)
+    g_mix, = torch.autograd.grad(mixture, current)
+    g_exp, = torch.autograd.grad(expected, current)
+    assert torch.allclose(g_mix, g_exp, atol=1e-6)
+    # IQN-style per-sample taus (B, N) give the same identity
+    taus_b = torch.rand(b, n, generator=g)
+    mixture = discrete_quantile_critic_loss(current, atoms, probs, taus_b, 1.0)
+    expected = sum(probs[0, i] * probs[1, j] * discrete_quantile_critic_loss(current, atoms, probs, taus_b, 1.0,
+                                                                              torch.tensor([i, j]))
+                   for i in range(a) for j in range(a))
+    assert mixture.item() == pytest.approx(float(expected.detach()), rel=1e-5)
+
+
+def test_soft_target_atoms_and_termination():
+    rewards, terminated = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0])
+    atoms = torch.tensor([[1.0, 3.0], [5.0, 7.0]])
+    out = quantile_soft_target(rewards, terminated, atoms, torch.tensor([-1.0, -2.0]), 0.5, 0.9)
+    # row 0: 1 + 0.9 * (atoms + 0.5); row 1: terminated -> r only
+    assert torch.allclose(out, torch.tensor([[1 + 0.9 * 1.5, 1 + 0.9 * 3.5], [2.0, 2.0]]))
+    per_action = quantile_soft_target(rewards, terminated, atoms.unsqueeze(0).expand(2, 2, 2),
+                                      torch.tensor([[0.0, -1.0], [0.0, 0.0]]), 1.0, 1.0)
+    assert per_action[0, 1].tolist() == [7.0, 9.0]  # b = 0, a'' = 1: 1 + (5, 7) - 1 * (-1)
+    critic_loss = quantile_critic_loss(torch.zeros(3, 2, 2), atoms, quantile_midpoints(2))
+    assert critic_loss.item() == pytest.approx(3 * quantile_huber_loss(torch.zeros(2, 2), atoms,
+                                                                       quantile_midpoints(2)).item())
+
+
+# -- agents --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule,n", [("min_mean", 2), ("truncate:2", 3)])
+def test_rules_run_and_update_every_critic(rule, n):
+    for cls, env in ((QRSAC, "pendulum"), (DiscreteQRSAC, "cartpole")):
+        agent = cls(env, **TINY, critic_rule=rule, n_critics=n)
+        before = [p.detach().clone() for p in agent.critic.parameters()]
+        agent.learn(120)
+        assert agent.n_updates > 0
+        for p0, p1 in zip(before, agent.critic.parameters()):
+            assert all(not torch.equal(p0[i], p1[i]) for i in range(n))  # every member moved
+
+
+def test_discrete_sample_target_uses_the_agent_generator():
+    a = DiscreteQRSAC("cartpole", **TINY, discrete_target="sample").learn(150)
+    b = DiscreteQRSAC("cartpole", **TINY, discrete_target="sample").learn(150)
+    c = DiscreteQRSAC("cartpole", **TINY).learn(150)
+    pa, pb, pc = (list(x.critic.parameters()) for x in (a, b, c))
+    assert all(torch.equal(x, y) for x, y in zip(pa, pb))
+    assert any(not torch.equal(x, y) for x, y in zip(pa, pc))
+
+
+def test_actor_step_leaves_no_critic_weight_gradients():
+    agent = QRSAC("pendulum", **TINY, critic_rule="truncate:1", n_critics=2).learn(100)
+    seen = {}
+    original = agent.critic_optimizer.step
+
+    def record():
+        seen["grads"] = [p.grad.clone() for p in agent.critic.parameters()]
+        original()
+
+    agent.critic_optimizer.step = record
+    agent._train_step()
+    # the actor's backward ran after the critic step: critic grads are still exactly the critic loss's
+    assert all(torch.equal(g, p.grad) for g, p in zip(seen["grads"], agent.critic.parameters()))
+
+
+def test_bf16_precision_runs_with_fp32_weights_and_losses():
+    for cls, env in ((QRSAC, "pendulum"), (DiscreteQRSAC, "cartpole")):
+        agent = cls(env, **TINY, precision="bf16").learn(120)
+        assert agent.n_updates > 0
+        assert all(p.dtype == torch.float32 for p in agent.critic.parameters())
+    with pytest.raises(ValueError, match="QRSAC.*precision"):
+        QRSAC("pendulum", **TINY, precision="fp16")
+
+
+def test_presets_build_on_their_envs():
+    for alias, preset in qrsac.PRESETS.items():
+        agent = QRSAC(alias)
+        assert all(getattr(agent.config, k) == v for k, v in preset.items()), alias
+    for alias, preset in qrsac.DISCRETE_PRESETS.items():
+        agent = DiscreteQRSAC(alias)
+        assert all(getattr(agent.config, k) == v for k, v in preset.items()), alias
+    assert DiscreteQRSAC("cartpole").config.target_update_interval == 10
+    low = DiscreteQRSAC("lanekeeping-relative", **qrsac.LOWER_CAPACITY)
+    assert low.config.critic_hidden_sizes == (512, 512, 512)
+    assert low.critic.params[-2].shape[-1] == low.n_actions * 25  # |A| x N outputs (Table A.19: 225)
+    assert QRSAC("lanekeeping").config.critic_rule == "single"
+    assert QRSAC("pendulum").config.critic_rule == "truncate:2"
+
+
+def test_cli_picks_the_class_from_the_action_space():
+    assert qrsac.agent_for("pendulum")[0] is QRSAC
+    assert qrsac.agent_for("cartpole")[0] is DiscreteQRSAC
+
+
+# -- learning (slow) -----------------------------------------------------------------------------------
+
+
+def last20_reaches(agent, threshold, max_steps):
+    def stop(a):
+        return not (len(a.episodes) >= 20 and np.mean([r for _, r, _ in a.episodes[-20:]]) >= threshold)
+
+    agent.learn(max_steps, callback=stop)
+    return float(np.mean([r for _, r, _ in agent.episodes[-20:]])), agent.num_timesteps
+
+
+def eval_reaches(agent, threshold, max_steps, every=2000, start=6000):
+    best = -math.inf
+    while agent.num_timesteps < max_steps:
+        agent.learn(start if agent.num_timesteps == 0 else every)
+        best = max(best, float(agent.evaluate(5).mean()))
+        if best >= threshold:
+            break
+    return best, agent.num_timesteps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_discrete_qrsac_learns_cartpole(seed):
+    mean, steps = last20_reaches(DiscreteQRSAC("cartpole", seed=seed, target_update_interval=10), 400, 50_000)
+    print(f"DiscreteQRSAC cartpole seed {seed}: last-20 mean {mean:.1f} at step {steps}")
+    assert mean >= 400
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_qrsac_learns_pendulum(seed):
+    best, steps = eval_reaches(QRSAC("pendulum", seed=seed), -250, 20_000)
+    print(f"QRSAC pendulum seed {seed}: eval {best:.1f} at step {steps}")
+    assert best >= -250
+
+
+@pytest.mark.slow
+def test_qrsac_truncate_against_sb3_contrib_tqc():
+    """QRSAC truncate:2 with 2 critics vs TQC with the same settings; not worse by more than TQC's spread."""
+    from sb3_contrib import TQC
+
+    steps, seeds = 8_000, (0, 1)
+    ours, theirs = [], []
+    for seed in seeds:
+        agent = QRSAC("pendulum", seed=seed).learn(steps)
+        ours.append(float(agent.evaluate(10).mean()))
+        model = TQC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
+                    learning_starts=100, batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+                    top_quantiles_to_drop_per_net=2, ent_coef="auto_1.0", target_entropy=-1.0,
+                    policy_kwargs=dict(net_arch=[256, 256], n_critics=2, n_quantiles=25), seed=seed,
+                    device="cpu", verbose=0)
+        model.learn(steps)
+        env = gym.make("Pendulum-v1")
+        returns = []
+        for i in range(10):
+            obs, _ = env.reset(seed=10**6 + seed + i)
+            done, total = False, 0.0
+            while not done:
+                obs, r, term, trunc, _ = env.step(model.predict(obs, deterministic=True)[0])
+                total, done = total + r, term or trunc
+            returns.append(total)
+        theirs.append(float(np.mean(returns)))
+    spread = max(theirs) - min(theirs)
+    print(f"QRSAC {ours} vs TQC {theirs}, TQC spread {spread:.1f}")
+    assert statistics.mean(ours) >= statistics.mean(theirs) - max(spread, 1.0)
