@@ -35,6 +35,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from experiment import parse_assignment, parse_value  # noqa: E402  (one parser for --set in both tools)
+
 DEFAULT_STORAGE = "sqlite:///results/tune.db"
 
 
@@ -349,19 +352,6 @@ def run_worker(args) -> None:
     if path:
         print(f"tune: best trial {study.best_trial.number}: value {study.best_value:.4g}; config {path}")
 
-
-def parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def parse_assignment(text: str) -> tuple[str, str]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
-    key, value = text.split("=", 1)
-    return key.strip().replace("-", "_"), value.strip()
 
 
 def build_parser() -> argparse.ArgumentParser:
