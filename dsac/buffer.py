@@ -116,7 +116,7 @@ class ReplayBuffer:
                 f"ReplayBuffer.sample: batch_size {batch_size} > {self.size} stored transitions"
             )
         idx = self.rng.integers(0, self.size, size=batch_size)
-        batch = Batch(*(torch.from_numpy(a[idx]) for a in self._arrays()))
+        batch = Batch(*(torch.from_numpy(np.take(a, idx, axis=0)) for a in self._arrays()))  # take: faster than a[idx]
         if self.device.type != "cpu":
             batch = Batch(*(t.to(self.device) for t in batch))
         return batch

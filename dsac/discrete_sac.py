@@ -140,7 +140,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 

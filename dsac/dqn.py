@@ -111,7 +111,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 
@@ -502,7 +502,15 @@ class DQN:
         if self.rng.random() < self.epsilon:
             return int(self.rng.integers(self.env.action_space.n))
         net = self.target_net if self.config.act_with_target else self.q_net
-        return int(self._greedy(obs, net)[0])
+        # One observation: a numpy forward on views of the live weights (~7x faster than torch's per-op
+        # overhead for these tiny products); the same MLP function as `net(obs)`.
+        if self.device.type != "cpu":
+            return int(self._greedy(obs, net)[0])
+        x = obs
+        *hidden, last = net.layers
+        for layer in hidden:
+            x = np.maximum(x @ layer.weight.detach().numpy().T + layer.bias.detach().numpy(), 0.0)
+        return int(np.argmax(x @ last.weight.detach().numpy().T + last.bias.detach().numpy()))
 
     # -- learning ------------------------------------------------------------------------------------
 

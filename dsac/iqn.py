@@ -6,7 +6,7 @@ quantile fraction tau as an input; its mean over tau ~ U(0, 1) is q. Every env s
     q_beta(s, a) = (1/K) sum_k Z_{beta(tau_k)}(s, a), tau_k ~ U(0, 1)      (K = num_quantile_samples)
     a_t   = epsilon-greedy w.r.t. q_beta(s_t, ., xi)                     (line 3; see `act_with_target`)
     store (s_t, a_t, r_t, s_{t+1}, terminated_t) in B                   (line 4)
-    a*    = argmax_a q_beta(s', a, xi^-)                                 (line 6; see `risk_in_target`)
+    a*    = argmax_a q_beta(s', a, xi)             (line 6 has xi^-; see `double_q`, `risk_in_target`)
     tau_i, tau'_j ~ U(0, 1), i = 1..N, j = 1..N'                         (line 7)
     delta_ij = r + gamma (1 - d) Z_{tau'_j}(s', a*, xi^-) - Z_{tau_i}(s, a, xi)      (line 8)
     L     = mean over the minibatch of sum_i (1/N') sum_j rho^kappa_{tau_i}(delta_ij) (line 9)
@@ -37,6 +37,9 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - Line 3 acts with the target network xi^- as written; default `act_with_target=False` (online network).
 - kappa = 1 (not in the thesis tables), the Huber part divided by kappa as in the IQN paper.
 - A time-limit truncation bootstraps: d is gymnasium's `terminated`, never `truncated`.
+- a* comes from the online network (double Q-learning, `double_q=True`, default), for the reason given
+  in dsac.qrdqn: with line 6 as written (`double_q=False`) the CartPole preset's mean quantile climbed past
+  1 / (1 - gamma) = 100 and the return collapsed (seeds 1 and 2 ended at 105 and 227 after 50k steps).
 
 Run: python -m dsac.iqn --env cartpole --total-steps 50000 --risk cvar:0.25
 """
@@ -74,6 +77,8 @@ class IQNConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size (SB3 `learning_rate`, thesis `lr`)."""
+    adam_eps: float = 1e-8
+    """Adam's epsilon (torch's default; the QR-DQN and IQN papers used 0.01 / 32)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -124,6 +129,8 @@ class IQNConfig:
     """Clip the gradient norm to this value; None disables clipping (the thesis does not clip)."""
     act_with_target: bool = False
     """Act greedily w.r.t. the target network, as Algorithm 2.2 line 3 writes; False: online network."""
+    double_q: bool = True
+    """a* from the online network's q_beta (double Q-learning); False: the target network's (Alg. 2.2 line 6)."""
     seed: int = 0
     """Seed of the network initialisation, the taus, exploration, replay sampling and the env."""
     device: str = "cpu"
@@ -208,7 +215,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 
@@ -265,7 +272,8 @@ class _QuantileHuber(torch.autograd.Function):
     def forward(ctx, current, target, taus, kappa):
         delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, N')
         g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, N')
-        weighted = torch.where(delta < 0, 1.0 - taus, taus).mul_(g)  # |tau_i - 1{delta < 0}| g, (B, N, N')
+        # |tau_i - 1{delta < 0}| g, (B, N, N'); this form is several times faster than torch.where on CPU
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g)
         ctx.save_for_backward(weighted)
         return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
 
@@ -319,7 +327,7 @@ def iqn_loss(
 
     z: (B, N, A) online Z_{tau_i}(s, ., xi) at `taus`, (N,) or (B, N): the taus the loss weights with;
     actions: (B,) int64; rewards, terminated: (B,);
-    next_z_select: (B, K, A) target Z_{beta(tau_k)}(s', ., xi^-) that choose a* = argmax_a mean_k;
+    next_z_select: (B, K, A) Z_{beta(tau_k)}(s', ., xi^-) (or xi, `double_q`) that choose a* = argmax_a mean_k;
     next_z: (B, N', A) target Z_{tau'_j}(s', ., xi^-); both treated as constants.
     Returns quantile_huber_loss(Z_{tau_i}(s, a), r + gamma (1 - d) Z_{tau'_j}(s', a*), taus, kappa).
     """
@@ -643,7 +651,8 @@ class IQN:
         torch.manual_seed(cfg.seed)
         self.q_net = ImplicitQuantileNet(n_obs, n_actions, cfg).to(self.device)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, fused=True)
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+                                          fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, n_actions=n_actions,
                                    seed=cfg.seed, device=self.device)
         self.rng = np.random.default_rng(cfg.seed)  # exploration
@@ -674,6 +683,7 @@ class IQN:
 
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
+            (cfg.adam_eps > 0, f"adam_eps must be > 0, got {cfg.adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,
@@ -782,8 +792,10 @@ class IQN:
         select = self._acting_taus(b, deterministic=False, target=True)  # beta(tau_k): (K,) or (B, K)
         with torch.no_grad():  # one target pass, (B, K + N', A): K taus for a*, then the N' target taus
             next_all = self.target_net(batch.next_obs, torch.cat([select, tau_prime], dim=-1))
+            # (B, K, A) values that choose a*: the target's, or the online network's (double_q)
+            chooser = self.q_net(batch.next_obs, select) if cfg.double_q else next_all[:, :k]
         z = self.q_net(batch.obs, taus)  # (B, N, A), at the same taus the loss weights with
-        loss = iqn_loss(z, taus, batch.actions, batch.rewards, next_all[:, :k], next_all[:, k:],
+        loss = iqn_loss(z, taus, batch.actions, batch.rewards, chooser, next_all[:, k:],
                         batch.terminated, cfg.gamma, cfg.kappa)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

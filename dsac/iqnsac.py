@@ -293,7 +293,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 
@@ -400,6 +400,17 @@ class EnsembleIQN(nn.Module):
             h_t = torch.relu(self.tau_net(features, p[n_s:n_s + n_t]))  # (n, Bt T, E)
         else:
             h_t = self.tau_net(taus.reshape(bt * t, 1), p[n_s:n_s + n_t])  # (n, Bt T, E)
+        if len(p) - n_s - n_t == 2:
+            # q_c is one linear layer: sum_e W_eo s_be t_te = ((s_b * W_.o) . t_t), the same function without
+            # the (n, B, T, E) product tensor (A times smaller for |A| outputs: the CartPole presets).
+            weight, bias = p[-2], p[-1]  # (n, E, out), (n, 1, out)
+            scaled = (h_s.unsqueeze(2) * weight.transpose(1, 2).unsqueeze(1))  # (n, B, out, E)
+            if bt == 1:  # (n, B out, E) @ (n, E, T) -> (n, B, out, T)
+                out = torch.bmm(scaled.reshape(self.n, -1, self.embedding_dim), h_t.transpose(1, 2))
+            else:  # (n B, out, E) @ (n B, E, T) -> (n B, out, T)
+                out = torch.bmm(scaled.reshape(self.n * b, -1, self.embedding_dim),
+                                h_t.view(self.n * b, t, self.embedding_dim).transpose(1, 2))
+            return out.view(self.n, b, -1, t).transpose(2, 3) + bias.unsqueeze(1)  # (n, B, T, out)
         # (n, B, T, E), the Hadamard product
         h = h_s.unsqueeze(2) * h_t.view(self.n, bt, t, self.embedding_dim)
         out = self.final_net(h.reshape(self.n, b * t, self.embedding_dim), p[n_s + n_t:])  # (n, B T, out)
@@ -473,7 +484,8 @@ class _QuantileHuber(torch.autograd.Function):
     def forward(ctx, current, target, taus, kappa):
         delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, N')
         g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, N')
-        weighted = torch.where(delta < 0, 1.0 - taus, taus).mul_(g)  # |tau_i - 1{delta < 0}| g, (B, N, N')
+        # |tau_i - 1{delta < 0}| g, (B, N, N'); this form is several times faster than torch.where on CPU
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g)
         ctx.save_for_backward(weighted)
         return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
 
@@ -656,6 +668,28 @@ def quantile_critic_loss(current: torch.Tensor, target: torch.Tensor, taus: torc
     return n_critics * quantile_huber_loss(current.reshape(n_critics * b, n), flat_target, flat_taus, kappa)
 
 
+# Copied from dsac.qrsac._WeightedQuantileHuber
+class _WeightedQuantileHuber(torch.autograd.Function):
+    """sum_bij w_bj rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward, as `_QuantileHuber`.
+
+    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g, g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
+    """
+
+    @staticmethod
+    def forward(ctx, current, target, weights, taus, kappa):
+        delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, M)
+        g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, M)
+        # w_bj |tau_i - 1{delta < 0}| g, (B, N, M); faster than torch.where on CPU (see `_QuantileHuber`)
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g).mul_(weights.unsqueeze(1))
+        ctx.save_for_backward(weighted)
+        return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        (weighted,) = ctx.saved_tensors
+        return -grad_output * weighted.sum(dim=2), None, None, None, None
+
+
 # Copied from dsac.qrsac.weighted_quantile_huber_loss
 def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
                                  taus: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
@@ -668,15 +702,11 @@ def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, we
     if target.shape != weights.shape or target.shape[0] != b:
         raise ValueError(f"weighted_quantile_huber_loss: target {tuple(target.shape)} and weights "
                          f"{tuple(weights.shape)} must both be (batch={b}, M)")
-    delta = target.detach().unsqueeze(1) - current.unsqueeze(2)  # (B, N, M)
-    abs_delta = delta.abs()
-    if kappa > 0:
-        huber = torch.where(abs_delta <= kappa, 0.5 * delta.pow(2) / kappa, abs_delta - 0.5 * kappa)
-    else:
-        huber = abs_delta
-    tau = taus.detach().reshape(-1, n, 1)  # (1 or B, N, 1)
-    rho = torch.where(delta.detach() < 0, 1.0 - tau, tau) * huber  # (B, N, M)
-    return (rho * weights.detach().unsqueeze(1)).sum(dim=(1, 2)).mean()
+    if not kappa >= 0:
+        raise ValueError(f"weighted_quantile_huber_loss: kappa must be >= 0, got {kappa}")
+    total = _WeightedQuantileHuber.apply(current, target.detach(), weights.detach(),
+                                         taus.detach().reshape(-1, n, 1), float(kappa))
+    return total / b
 
 
 # Copied from dsac.qrsac.discrete_quantile_critic_loss

@@ -6,7 +6,7 @@ theta_i(s, a) the quantile of Z(s, a) at the midpoint tau_i = (2i - 1) / (2N), i
     q(s, a) = (1/N) sum_i theta_i(s, a)                          (the mean of the quantiles)
     a_t     = epsilon-greedy w.r.t. q(s_t, ., xi)                 (line 3; see `act_with_target`)
     store (s_t, a_t, r_t, s_{t+1}, terminated_t) in B            (line 4)
-    a*      = argmax_a q(s', a, xi^-)                             (line 6)
+    a*      = argmax_a q(s', a, xi)                               (line 6 has xi^-; see `double_q`)
     T theta_j = r + gamma (1 - d) theta_j(s', a*, xi^-)           (line 7)
     L       = mean over the minibatch of sum_i (1/N) sum_j rho^kappa_{tau_i}(T theta_j - theta_i(s, a, xi))
                                                                   (line 8; `quantile_huber_loss`)
@@ -22,6 +22,15 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - The loss sums over the N online quantiles and averages over the N target samples and the batch (the
   1/N of line 8 is the 1/N' of the target samples; N' = N here).
 - A time-limit truncation bootstraps: d is gymnasium's `terminated`, never `truncated`.
+- a* comes from the online network (double Q-learning, van Hasselt et al. 2016; `double_q=True`, default);
+  line 6 as written, a* from the target network, is `double_q=False`. Why: with the CartPole preset
+  (C = 100, 50k steps) line 6 as written diverged on 2 of 6 seeds (seeds 2 and 4): after the policy reached
+  500 the mean quantile climbed past 1 / (1 - gamma) = 100, the largest possible return, and the return
+  fell to 65-245; the max over two nearly equal action values keeps picking the noisier one. With double
+  Q, seeds 0-4 ended at 430-493 (0, 1, 3 and 5 without it: 448-475; sb3-contrib, which follows line 6,
+  had 5 of 5 seeds at 470-500). Neither gradient clipping (norm 10; seed 4 fell to 306) nor Adam's epsilon
+  0.01 / 32 (`adam_eps`; seed 2 fell to 160) stopped the divergence. The thesis's stability study (its
+  Fig. 4.3) used line 6 as written: reproduce it with `double_q=False`.
 
 Run: python -m dsac.qrdqn --env cartpole --total-steps 50000
 """
@@ -59,6 +68,8 @@ class QRDQNConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size (SB3 `learning_rate`, thesis `lr`)."""
+    adam_eps: float = 1e-8
+    """Adam's epsilon (torch's default; the QR-DQN and IQN papers used 0.01 / 32)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -87,6 +98,8 @@ class QRDQNConfig:
     """Huber threshold of the quantile Huber loss; 0: plain quantile regression loss (thesis kappa)."""
     max_grad_norm: float | None = None
     """Clip the gradient norm to this value; None disables clipping (the thesis does not clip)."""
+    double_q: bool = True
+    """a* of the target from the online network's mean (double Q-learning); False: the target's (Alg. 2.1)."""
     act_with_target: bool = False
     """Act greedily w.r.t. the target network, as Algorithm 2.1 line 3 writes; False: online network."""
     seed: int = 0
@@ -118,7 +131,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 
@@ -138,7 +151,8 @@ class _QuantileHuber(torch.autograd.Function):
     def forward(ctx, current, target, taus, kappa):
         delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, N')
         g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, N')
-        weighted = torch.where(delta < 0, 1.0 - taus, taus).mul_(g)  # |tau_i - 1{delta < 0}| g, (B, N, N')
+        # |tau_i - 1{delta < 0}| g, (B, N, N'); this form is several times faster than torch.where on CPU
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g)
         ctx.save_for_backward(weighted)
         return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
 
@@ -184,13 +198,15 @@ def qrdqn_loss(
     terminated: torch.Tensor,
     gamma: float,
     kappa: float = 1.0,
+    next_quantiles_online: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """QR-DQN loss of thesis Algorithm 2.1 lines 6-8.
 
     quantiles: (B, A, N) online theta(s, ., xi); actions: (B,) int64; rewards, terminated: (B,);
     next_quantiles_target: (B, A, N) target-network theta(s', ., xi^-), treated as a constant.
     a* = argmax_a mean_j theta_j(s', a, xi^-); T theta_j = r + gamma (1 - d) theta_j(s', a*, xi^-);
-    returns quantile_huber_loss(theta(s, a), T theta, midpoints, kappa).
+    returns quantile_huber_loss(theta(s, a), T theta, midpoints, kappa). With next_quantiles_online (B, A, N)
+    (double Q-learning), a* = argmax_a mean_j theta_j(s', a, xi) instead.
     """
     if quantiles.ndim != 3 or next_quantiles_target.shape != quantiles.shape:
         raise ValueError(
@@ -200,7 +216,8 @@ def qrdqn_loss(
     b, _, n = quantiles.shape
     current = quantiles.gather(1, actions.long().view(b, 1, 1).expand(b, 1, n)).squeeze(1)  # (B, N)
     with torch.no_grad():
-        a_star = next_quantiles_target.mean(dim=2).argmax(dim=1)  # (B,)
+        chooser = next_quantiles_target if next_quantiles_online is None else next_quantiles_online
+        a_star = chooser.mean(dim=2).argmax(dim=1)  # (B,)
         index = a_star.view(b, 1, 1).expand(b, 1, n)
         next_theta = next_quantiles_target.gather(1, index).squeeze(1)  # (B, N)
         target = rewards.unsqueeze(1) + (gamma * (1.0 - terminated)).unsqueeze(1) * next_theta  # (B, N)
@@ -507,7 +524,8 @@ class QRDQN:
         torch.manual_seed(cfg.seed)
         self.q_net = MLP(n_obs, cfg.hidden_sizes, n_actions * cfg.n_quantiles).to(self.device)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, fused=True)
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+                                          fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, n_actions=n_actions,
                                    seed=cfg.seed, device=self.device)
         self.rng = np.random.default_rng(cfg.seed)  # exploration
@@ -530,6 +548,7 @@ class QRDQN:
             raise ValueError(f"QRDQN: needs a flat Box observation space, got {obs_space}")
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
+            (cfg.adam_eps > 0, f"adam_eps must be > 0, got {cfg.adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,
@@ -601,9 +620,10 @@ class QRDQN:
         shape = (cfg.batch_size, self.n_actions, cfg.n_quantiles)
         with torch.no_grad():
             next_quantiles = self.target_net(batch.next_obs).view(shape)  # (B, A, N)
+            next_online = self.q_net(batch.next_obs).view(shape) if cfg.double_q else None  # (B, A, N)
         quantiles = self.q_net(batch.obs).view(shape)  # (B, A, N)
         loss = qrdqn_loss(quantiles, batch.actions, batch.rewards, next_quantiles, batch.terminated,
-                          cfg.gamma, cfg.kappa)
+                          cfg.gamma, cfg.kappa, next_online)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:

@@ -255,7 +255,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
         return F.linear(x, last.weight, last.bias)
 
 
@@ -397,7 +397,8 @@ class _QuantileHuber(torch.autograd.Function):
     def forward(ctx, current, target, taus, kappa):
         delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, N')
         g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, N')
-        weighted = torch.where(delta < 0, 1.0 - taus, taus).mul_(g)  # |tau_i - 1{delta < 0}| g, (B, N, N')
+        # |tau_i - 1{delta < 0}| g, (B, N, N'); this form is several times faster than torch.where on CPU
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g)
         ctx.save_for_backward(weighted)
         return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
 
@@ -514,6 +515,27 @@ def quantile_critic_loss(current: torch.Tensor, target: torch.Tensor, taus: torc
     return n_critics * quantile_huber_loss(current.reshape(n_critics * b, n), flat_target, flat_taus, kappa)
 
 
+class _WeightedQuantileHuber(torch.autograd.Function):
+    """sum_bij w_bj rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward, as `_QuantileHuber`.
+
+    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g, g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
+    """
+
+    @staticmethod
+    def forward(ctx, current, target, weights, taus, kappa):
+        delta = target.unsqueeze(1) - current.unsqueeze(2)  # (B, N, M)
+        g = delta.mul(1.0 / kappa).clamp_(-1.0, 1.0) if kappa > 0 else delta.sign()  # (B, N, M)
+        # w_bj |tau_i - 1{delta < 0}| g, (B, N, M); faster than torch.where on CPU (see `_QuantileHuber`)
+        weighted = (delta < 0).float().sub_(taus).abs_().mul_(g).mul_(weights.unsqueeze(1))
+        ctx.save_for_backward(weighted)
+        return torch.dot(weighted.flatten(), delta.add_(g, alpha=-0.5 * kappa).flatten())
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        (weighted,) = ctx.saved_tensors
+        return -grad_output * weighted.sum(dim=2), None, None, None, None
+
+
 def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
                                  taus: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
     """Quantile Huber loss against weighted target atoms: mean_b sum_i sum_j w_bj rho^kappa_{tau_i}(delta_bij).
@@ -525,15 +547,11 @@ def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, we
     if target.shape != weights.shape or target.shape[0] != b:
         raise ValueError(f"weighted_quantile_huber_loss: target {tuple(target.shape)} and weights "
                          f"{tuple(weights.shape)} must both be (batch={b}, M)")
-    delta = target.detach().unsqueeze(1) - current.unsqueeze(2)  # (B, N, M)
-    abs_delta = delta.abs()
-    if kappa > 0:
-        huber = torch.where(abs_delta <= kappa, 0.5 * delta.pow(2) / kappa, abs_delta - 0.5 * kappa)
-    else:
-        huber = abs_delta
-    tau = taus.detach().reshape(-1, n, 1)  # (1 or B, N, 1)
-    rho = torch.where(delta.detach() < 0, 1.0 - tau, tau) * huber  # (B, N, M)
-    return (rho * weights.detach().unsqueeze(1)).sum(dim=(1, 2)).mean()
+    if not kappa >= 0:
+        raise ValueError(f"weighted_quantile_huber_loss: kappa must be >= 0, got {kappa}")
+    total = _WeightedQuantileHuber.apply(current, target.detach(), weights.detach(),
+                                         taus.detach().reshape(-1, n, 1), float(kappa))
+    return total / b
 
 
 def discrete_quantile_critic_loss(current: torch.Tensor, target_atoms: torch.Tensor, next_probs: torch.Tensor,

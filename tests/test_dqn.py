@@ -65,6 +65,18 @@ def test_act_with_target(act_with_target, expected):
     assert agent.predict(obs) == 0  # predict always uses the online network
 
 
+def test_greedy_acting_matches_the_network_after_training():
+    # _act's one-observation numpy forward must pick what the torch network picks, also once Adam has
+    # changed the weights in place (the numpy views follow the live parameters)
+    agent = DQN("cartpole", learning_starts=32, batch_size=32, exploration_initial_eps=0.0,
+                exploration_final_eps=0.0).learn(300)
+    obs = np.random.default_rng(0).normal(size=(200, 4)).astype(np.float32)
+    with torch.no_grad():
+        q = agent.q_net(torch.from_numpy(obs))
+    assert [agent._act(o) for o in obs] == q.argmax(dim=1).tolist()
+    assert (q.max(dim=1).values - q.min(dim=1).values).min() > 0  # no ties that could hide a mismatch
+
+
 def test_hard_target_update_every_c_steps():
     agent = DQN("cartpole", target_update_interval=50, learning_starts=10, batch_size=8, hidden_sizes=(8,))
     agent.learn(50)

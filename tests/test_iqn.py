@@ -242,6 +242,42 @@ def test_iqn_loss_target_and_shape_errors():
         iqn_loss(z, torch.rand(n_prime), actions, rewards, select, next_z, terminated, 0.9)
 
 
+@pytest.mark.parametrize("double_q", [False, True])
+def test_double_q_chooses_a_star_with_the_online_network(double_q, monkeypatch):
+    agent = IQN("cartpole", **dict(TINY, num_quantile_samples=5), double_q=double_q)
+    agent.learn(TINY["learning_starts"])  # fill the buffer
+    with torch.no_grad():  # make the online network differ from the target
+        for p in agent.q_net.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    seen = {}
+    real_loss = iqn.iqn_loss
+
+    def recording_loss(z, taus, actions, rewards, next_z_select, next_z, terminated, gamma, kappa=1.0):
+        seen["select"] = next_z_select
+        return real_loss(z, taus, actions, rewards, next_z_select, next_z, terminated, gamma, kappa)
+
+    calls = []
+    for name in ("q_net", "target_net"):
+        net = getattr(agent, name)
+        real_forward = net.forward
+        def forward(obs, taus, _real=real_forward, _name=name):  # noqa: E306
+            out = _real(obs, taus)
+            calls.append((_name, out))
+            return out
+        monkeypatch.setattr(net, "forward", forward)
+    monkeypatch.setattr(iqn, "iqn_loss", recording_loss)
+    calls.clear()
+    agent._train_step()
+    k = agent.config.num_quantile_samples
+    target_select = next(out for name, out in calls if name == "target_net")[:, :k]
+    if double_q:  # the online network's (B, K, A) values at s' choose a*, not the target's
+        online_select = [out for name, out in calls if name == "q_net" and out.shape[1] == k]
+        assert len(online_select) == 1 and torch.equal(seen["select"], online_select[0])
+        assert not torch.equal(seen["select"], target_select)
+    else:
+        assert torch.equal(seen["select"], target_select)
+
+
 def test_quantile_huber_copy_golden_values():
     current, target = torch.tensor([[0.0, 1.0, 2.0]]), torch.tensor([[0.5, 3.0, -1.0, 1.0]])
     assert quantile_huber_loss(current, target, quantile_midpoints(3)).item() == pytest.approx(
@@ -268,10 +304,11 @@ def test_train_step_weights_the_loss_with_the_taus_of_the_forward_pass(share, mo
     agent.target_net = StubZ(lambda taus: target(torch.zeros(32, 4), taus))
     agent.optimizer = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0)
     agent._train_step()
-    (online_taus,), (target_taus,) = agent.q_net.calls, agent.target_net.calls
+    (select_taus, online_taus), (target_taus,) = agent.q_net.calls, agent.target_net.calls
     shape = (8,) if share else (32, 8)
     assert online_taus.shape == shape and torch.equal(seen["loss_taus"], online_taus)
     assert target_taus.shape == ((16,) if share else (32, 16))  # K distorted taus for a*, then the N' taus'
+    assert torch.equal(select_taus, target_taus[..., :8])  # double_q: the online q_beta at those K taus picks a*
     assert torch.all(target_taus[..., :8] <= 0.5)  # cvar:0.5 in a* (risk_in_target)
     assert not torch.equal(target_taus[..., 8:], online_taus)  # tau' drawn independently of tau
 

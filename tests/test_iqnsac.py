@@ -30,6 +30,25 @@ def test_network_shapes_and_hadamard_structure():
     assert net.state_net.params[0].shape == (1, 3, 4) and len(net.state_net.params) == 2
 
 
+@pytest.mark.parametrize("n, out, shared", [(1, 2, True), (1, 2, False), (2, 1, True), (2, 3, False)])
+def test_one_layer_final_net_equals_the_explicit_hadamard_product(n, out, shared):
+    # with q_c a single linear layer the forward skips the (n, B, T, E) product tensor: same values, same grads
+    torch.manual_seed(0)
+    net = EnsembleIQN(n, 5, (8,), 12, (), out)
+    x, taus = torch.randn(7, 5), torch.rand(1 if shared else 7, 4)
+    p = list(net.parameters())
+    n_s, n_t = len(net.state_net.params), len(net.tau_net.params)
+    h = net.state_net(x, p[:n_s]).unsqueeze(2) * net.tau_net(taus.reshape(-1, 1), p[n_s:n_s + n_t]).view(
+        n, taus.shape[0], 4, 12)  # (n, B, T, E)
+    ref = net.final_net(h.reshape(n, -1, 12), p[n_s + n_t:]).view(n, 7, 4, out)
+    ours = net(x, taus)
+    assert ours.shape == (n, 7, 4, out)
+    assert torch.allclose(ours, ref, atol=1e-6)
+    g_ours = torch.autograd.grad(ours.square().sum(), p)
+    g_ref = torch.autograd.grad(ref.square().sum(), p)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_ours, g_ref))
+
+
 def test_risk_distortions_against_their_formulas():
     taus = torch.tensor([0.0, 0.1, 0.5, 0.9, 1.0])
     assert torch.equal(distort(taus, "neutral"), taus)

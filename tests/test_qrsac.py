@@ -102,6 +102,26 @@ def test_weighted_loss_with_uniform_weights_is_the_quantile_huber_loss():
         assert torch.allclose(ga, gb, atol=1e-6)
 
 
+@pytest.mark.parametrize("kappa", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("per_sample_taus", [False, True])
+def test_weighted_loss_value_and_gradient_match_the_definition(kappa, per_sample_taus):
+    g = torch.Generator().manual_seed(3)
+    cur = torch.randn(4, 5, generator=g, requires_grad=True)
+    tgt = torch.randn(4, 6, generator=g)
+    weights = torch.rand(4, 6, generator=g)
+    weights = weights / weights.sum(dim=1, keepdim=True)
+    taus = torch.rand(4, 5, generator=g) if per_sample_taus else quantile_midpoints(5)
+    ours = weighted_quantile_huber_loss(cur, tgt, weights, taus, kappa)
+    # the definition, written out: mean_b sum_i sum_j w_bj |tau_i - 1{d < 0}| L_kappa(d) / kappa
+    d = tgt.unsqueeze(1) - cur.unsqueeze(2)  # (B, N, M)
+    huber = d.abs() if kappa == 0 else torch.where(d.abs() <= kappa, 0.5 * d**2 / kappa, d.abs() - 0.5 * kappa)
+    t = taus.reshape(-1, 5, 1)
+    ref = ((t - (d < 0).float()).abs() * huber * weights.unsqueeze(1)).sum(dim=(1, 2)).mean()
+    assert ours.item() == pytest.approx(ref.item(), rel=1e-5)
+    (g_ours,), (g_ref,) = torch.autograd.grad(ours, cur), torch.autograd.grad(ref, cur)
+    assert torch.allclose(g_ours, g_ref, atol=1e-6)
+
+
 def test_mixture_loss_equals_the_expectation_of_the_sampled_loss():
     """The weighted ('mixture') loss is E over a''_b ~ pi(. | s'_b), independently per b, of the sampled loss."""
     g = torch.Generator().manual_seed(3)
