@@ -41,7 +41,10 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - The critics are one ensemble evaluated in a single batched pass (stacked weights, torch.baddbmm);
   `n_critics=2` is the twin minimum of Sec. 3.4, `n_critics=1` a single critic.
 - `precision="bf16"` runs the forward and backward passes of the update under bf16 autocast with fp32
-  master weights and fp32 losses; fp32 is the default.
+  master weights and fp32 losses; fp32 is the default. On this project's CPUs (AVX512-BF16) bf16 trained
+  Pendulum-v1 as fp32 did (seeds 0 and 1 passed -250 at the first evaluation, step 5000: -150.9 and -171.8
+  against -148 and -173) at 1.75x SB3's steps/s (fp32: 1.23x). It stays opt-in: the network outputs are
+  bf16 (8-bit mantissa), so a q of ~100 is resolved to ~0.5, too coarse for tasks with close action values.
 
 All randomness of training (uniform warm-up actions, policy noise, replay sampling) comes from the agent's
 own generators, which `state_dict` saves, so two agents in one process stay independent and a saved agent
