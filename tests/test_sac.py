@@ -255,14 +255,15 @@ def test_pendulum_learns(seed, precision):
 
 
 @pytest.mark.slow
-def test_against_sb3_sac():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_against_sb3_sac(precision):
     """Same hyperparameters and seeds, 15k steps, 10 deterministic evaluation episodes at the end."""
     from stable_baselines3 import SAC as SB3SAC
 
     steps, seeds = 15_000, (0, 1)
     ours, theirs = [], []
     for seed in seeds:
-        agent = SAC("pendulum", seed=seed).learn(steps)
+        agent = SAC("pendulum", seed=seed, precision=precision).learn(steps)
         ours.append(float(agent.evaluate(10).mean()))
         # our target entropy is in env-action nats; SB3's on [-1, 1]: subtract sum(log scale) = log 2
         model = SB3SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
@@ -280,5 +281,5 @@ def test_against_sb3_sac():
             returns.append(ret)
         theirs.append(float(np.mean(returns)))
     spread = max(theirs) - min(theirs)
-    print(f"SAC vs SB3 on Pendulum-v1, {steps} steps: ours {ours}, SB3 {theirs}, SB3 spread {spread:.1f}")
+    print(f"SAC ({precision}) vs SB3 on Pendulum-v1, {steps} steps: ours {ours}, SB3 {theirs}, SB3 spread {spread:.1f}")
     assert np.mean(ours) >= np.mean(theirs) - spread, (ours, theirs)
