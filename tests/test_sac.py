@@ -281,5 +281,6 @@ def test_against_sb3_sac(precision):
             returns.append(ret)
         theirs.append(float(np.mean(returns)))
     spread = max(theirs) - min(theirs)
-    print(f"SAC ({precision}) vs SB3 on Pendulum-v1, {steps} steps: ours {ours}, SB3 {theirs}, SB3 spread {spread:.1f}")
+    print(f"SAC ({precision}) vs SB3 on Pendulum-v1, {steps} steps: ours {ours}, SB3 {theirs}, "
+          f"SB3 spread {spread:.1f}")
     assert np.mean(ours) >= np.mean(theirs) - spread, (ours, theirs)
