@@ -6,7 +6,8 @@ quantile fraction tau as an input; its mean over tau ~ U(0, 1) is q. Every env s
     q_beta(s, a) = (1/K) sum_k Z_{beta(tau_k)}(s, a), tau_k ~ U(0, 1)      (K = num_quantile_samples)
     a_t   = epsilon-greedy w.r.t. q_beta(s_t, ., xi)                     (line 3; see `act_with_target`)
     store (s_t, a_t, r_t, s_{t+1}, terminated_t) in B                   (line 4)
-    a*    = argmax_a q_beta(s', a, xi)             (line 6 has xi^-; see `double_q`, `risk_in_target`)
+    a*    = argmax_a q_beta(s', a, xi)                                  (line 6 has xi^-; `double_q`,
+                                                                        `risk_in_target`)
     tau_i, tau'_j ~ U(0, 1), i = 1..N, j = 1..N'                         (line 7)
     delta_ij = r + gamma (1 - d) Z_{tau'_j}(s', a*, xi^-) - Z_{tau_i}(s, a, xi)      (line 8)
     L     = mean over the minibatch of sum_i (1/N') sum_j rho^kappa_{tau_i}(delta_ij) (line 9)

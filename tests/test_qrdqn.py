@@ -248,6 +248,7 @@ def test_qrdqn_learns_cartpole(cartpole_runs):
 
 @pytest.mark.slow
 def test_qrdqn_not_worse_than_sb3_contrib(cartpole_runs):
+    # ours runs with its defaults (double_q=True, see dsac.qrdqn); sb3-contrib follows Algorithm 2.1 line 6
     gym = pytest.importorskip("gymnasium")
     sb3_contrib = pytest.importorskip("sb3_contrib")
     theirs = []
