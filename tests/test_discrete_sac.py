@@ -5,8 +5,12 @@ import pytest
 import torch
 
 from dsac import DiscreteSAC, discrete_sac
-from dsac.discrete_sac import (discrete_actor_loss, discrete_critic_loss, discrete_soft_value,
-                               discrete_temperature_loss)
+from dsac.discrete_sac import (
+    discrete_actor_loss,
+    discrete_critic_loss,
+    discrete_soft_value,
+    discrete_temperature_loss,
+)
 
 TINY = dict(buffer_size=500, learning_starts=64, batch_size=32, actor_hidden_sizes=(16, 16),
             critic_hidden_sizes=(16, 16))

@@ -2,6 +2,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from learning import last20
 
 from dsac import DQN, dqn
 from dsac.dqn import dqn_loss
@@ -165,10 +166,6 @@ def test_non_finite_parameters_keep_last_good_checkpoint(tmp_path):
 # ---------------------------------------------------------------------------------------------------
 
 SEEDS = (0, 1, 2)
-
-
-def last20(episodes):
-    return float(np.mean([r for _, r, _ in episodes[-20:]]))
 
 
 @pytest.mark.slow

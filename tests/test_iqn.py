@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from learning import last20
 from torch import nn
 
 import dsac.iqn as iqn
@@ -444,7 +445,7 @@ def test_variants_run_and_resume(tmp_path):
 @pytest.mark.slow
 def test_iqn_learns_cartpole():
     means = {
-        seed: float(np.mean([r for _, r, _ in IQN("cartpole", seed=seed).learn(50_000).episodes[-20:]]))
+        seed: last20(IQN("cartpole", seed=seed).learn(50_000).episodes)
         for seed in (0, 1, 2)
     }
     print("IQN last-20 means:", means)

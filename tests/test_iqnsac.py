@@ -1,12 +1,12 @@
 """IQNSAC and Discrete IQNSAC: the network, tau consistency, risk distortions and behaviour; learning (slow)."""
 
 import copy
-import math
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from learning import eval_reaches, last20_reaches
 
 from dsac import IQNSAC, DiscreteIQNSAC, iqnsac
 from dsac.iqnsac import EnsembleIQN, distort, parse_risk, quantile_midpoints
@@ -172,14 +172,6 @@ def test_presets_build_on_their_envs():
 # -- learning (slow) -----------------------------------------------------------------------------------
 
 
-def last20_reaches(agent, threshold, max_steps):
-    def stop(a):
-        return not (len(a.episodes) >= 20 and np.mean([r for _, r, _ in a.episodes[-20:]]) >= threshold)
-
-    agent.learn(max_steps, callback=stop)
-    return float(np.mean([r for _, r, _ in agent.episodes[-20:]])), agent.num_timesteps
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_discrete_iqnsac_learns_cartpole(seed):
@@ -191,9 +183,6 @@ def test_discrete_iqnsac_learns_cartpole(seed):
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_iqnsac_learns_pendulum(seed):
-    agent, best = IQNSAC("pendulum", seed=seed), -math.inf
-    while agent.num_timesteps < 20_000 and best < -250:
-        agent.learn(6000 if agent.num_timesteps == 0 else 2000)
-        best = max(best, float(agent.evaluate(5).mean()))
-    print(f"IQNSAC pendulum seed {seed}: eval {best:.1f} at step {agent.num_timesteps}")
+    best, steps = eval_reaches(IQNSAC("pendulum", seed=seed), -250, 20_000)
+    print(f"IQNSAC pendulum seed {seed}: eval {best:.1f} at step {steps}")
     assert best >= -250

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from learning import last20
 from torch import nn
 
 from dsac.qrdqn import (
@@ -235,7 +236,7 @@ STEPS = 50_000
 def cartpole_runs():
     """Last-20-episode mean training return per seed, CartPole preset (C = 100), 50k steps."""
     return {
-        seed: float(np.mean([r for _, r, _ in QRDQN("cartpole", seed=seed).learn(STEPS).episodes[-20:]]))
+        seed: last20(QRDQN("cartpole", seed=seed).learn(STEPS).episodes)
         for seed in SEEDS
     }
 

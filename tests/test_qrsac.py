@@ -1,13 +1,13 @@
 """QRSAC and Discrete QRSAC: the pure losses, the critic rules, presets, CLI dispatch; learning (slow)."""
 
 import itertools
-import math
 import statistics
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from learning import eval_reaches, last20_reaches
 
 from dsac import QRSAC, DiscreteQRSAC, qrsac
 from dsac.qrsac import (
@@ -231,24 +231,6 @@ def test_cli_picks_the_class_from_the_action_space():
 
 
 # -- learning (slow) -----------------------------------------------------------------------------------
-
-
-def last20_reaches(agent, threshold, max_steps):
-    def stop(a):
-        return not (len(a.episodes) >= 20 and np.mean([r for _, r, _ in a.episodes[-20:]]) >= threshold)
-
-    agent.learn(max_steps, callback=stop)
-    return float(np.mean([r for _, r, _ in agent.episodes[-20:]])), agent.num_timesteps
-
-
-def eval_reaches(agent, threshold, max_steps, every=2000, start=6000):
-    best = -math.inf
-    while agent.num_timesteps < max_steps:
-        agent.learn(start if agent.num_timesteps == 0 else every)
-        best = max(best, float(agent.evaluate(5).mean()))
-        if best >= threshold:
-            break
-    return best, agent.num_timesteps
 
 
 @pytest.mark.slow

@@ -4,11 +4,19 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from learning import eval_reaches
 from torch.distributions import AffineTransform, Independent, Normal, TanhTransform, TransformedDistribution
 
 from dsac import SAC, sac
-from dsac.sac import (EnsembleMLP, actor_loss, critic_loss, soft_q_target, squashed_gaussian_log_prob,
-                      temperature_loss, value_loss)
+from dsac.sac import (
+    EnsembleMLP,
+    actor_loss,
+    critic_loss,
+    soft_q_target,
+    squashed_gaussian_log_prob,
+    temperature_loss,
+    value_loss,
+)
 
 TINY = dict(buffer_size=500, learning_starts=64, batch_size=32, actor_hidden_sizes=(16, 16),
             critic_hidden_sizes=(16, 16))
@@ -231,19 +239,11 @@ def test_two_agents_in_one_process_are_independent():
 def learn_pendulum(seed: int, steps: int, **overrides) -> tuple[float, int]:
     """Train SAC (pendulum preset); every 1000 steps from 5000 on, a 5-episode deterministic evaluation.
 
-    Returns (best evaluation mean, step it was reached at); stops once it reaches -250.
+    Returns (best evaluation mean, env steps done); stops once an evaluation reaches -250.
     """
-    agent = SAC("pendulum", seed=seed, **overrides)
-    best = (-math.inf, 0)
-    while agent.num_timesteps < steps:
-        agent.learn(1000 if agent.num_timesteps >= 5000 else 5000)
-        if agent.num_timesteps >= 5000:
-            score = float(agent.evaluate(5).mean())
-            best = max(best, (score, agent.num_timesteps))
-            if score >= -250:
-                break
-    print(f"SAC pendulum seed {seed} {overrides}: best eval {best[0]:.1f} at step {best[1]}")
-    return best
+    best, step = eval_reaches(SAC("pendulum", seed=seed, **overrides), -250, steps, every=1000, start=5000)
+    print(f"SAC pendulum seed {seed} {overrides}: best eval {best:.1f}, stopped at step {step}")
+    return best, step
 
 
 @pytest.mark.slow
