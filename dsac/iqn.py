@@ -38,9 +38,13 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - Line 3 acts with the target network xi^- as written; default `act_with_target=False` (online network).
 - kappa = 1 (not in the thesis tables), the Huber part divided by kappa as in the IQN paper.
 - A time-limit truncation bootstraps: d is gymnasium's `terminated`, never `truncated`.
-- a* comes from the online network (double Q-learning, `double_q=True`, default), for the reason given
-  in dsac.qrdqn: with line 6 as written (`double_q=False`) the CartPole preset's mean quantile climbed past
-  1 / (1 - gamma) = 100 and the return collapsed (seeds 1 and 2 ended at 105 and 227 after 50k steps).
+- Adam's epsilon is 0.01 / batch_size (`adam_eps=None`), the IQN paper's 0.01 / 32 at its batch of 32
+  (see dsac.qrdqn for why torch's 1e-8 is not used).
+- a* comes from the online network (double Q-learning, `double_q=True`, default); `double_q=False` is line 6
+  as written. Why: with line 6 as written the CartPole preset's mean quantile climbed past
+  1 / (1 - gamma) = 100 and the return collapsed. Last-20 means after 50k steps, seeds 0 / 1 / 2: line 6
+  305.2 / 105.2 / 227.3 with epsilon 1e-8 and 419.8 / 479.1 / 60.9 with 0.01 / 256 (seed 2 fell from 482
+  at 45k); double Q 407.3 / 482.3 / 414.2 (1e-8) and 424.2 / 379.1 / 500.0 (0.01 / 256).
 
 Run: python -m dsac.iqn --env cartpole --total-steps 50000 --risk cvar:0.25
 """
@@ -78,8 +82,8 @@ class IQNConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size (SB3 `learning_rate`, thesis `lr`)."""
-    adam_eps: float = 1e-8
-    """Adam's epsilon (torch's default; the QR-DQN and IQN papers used 0.01 / 32)."""
+    adam_eps: float | None = None
+    """Adam's epsilon; None: 0.01 / batch_size (the QR-DQN and IQN papers' 0.01 / 32 at batch 32; sb3-contrib)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -652,7 +656,8 @@ class IQN:
         torch.manual_seed(cfg.seed)
         self.q_net = ImplicitQuantileNet(n_obs, n_actions, cfg).to(self.device)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+        adam_eps = cfg.adam_eps if cfg.adam_eps is not None else 0.01 / cfg.batch_size
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=adam_eps,
                                           fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, n_actions=n_actions,
                                    seed=cfg.seed, device=self.device)
@@ -684,7 +689,7 @@ class IQN:
 
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
-            (cfg.adam_eps > 0, f"adam_eps must be > 0, got {cfg.adam_eps}"),
+            (cfg.adam_eps is None or cfg.adam_eps > 0, f"adam_eps must be > 0 or None, got {cfg.adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,

@@ -6,7 +6,7 @@ theta_i(s, a) the quantile of Z(s, a) at the midpoint tau_i = (2i - 1) / (2N), i
     q(s, a) = (1/N) sum_i theta_i(s, a)                          (the mean of the quantiles)
     a_t     = epsilon-greedy w.r.t. q(s_t, ., xi)                 (line 3; see `act_with_target`)
     store (s_t, a_t, r_t, s_{t+1}, terminated_t) in B            (line 4)
-    a*      = argmax_a q(s', a, xi)                               (line 6 has xi^-; see `double_q`)
+    a*      = argmax_a q(s', a, xi^-)                             (line 6; `double_q`: xi)
     T theta_j = r + gamma (1 - d) theta_j(s', a*, xi^-)           (line 7)
     L       = mean over the minibatch of sum_i (1/N) sum_j rho^kappa_{tau_i}(T theta_j - theta_i(s, a, xi))
                                                                   (line 8; `quantile_huber_loss`)
@@ -22,15 +22,18 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - The loss sums over the N online quantiles and averages over the N target samples and the batch (the
   1/N of line 8 is the 1/N' of the target samples; N' = N here).
 - A time-limit truncation bootstraps: d is gymnasium's `terminated`, never `truncated`.
-- a* comes from the online network (double Q-learning, van Hasselt et al. 2016; `double_q=True`, default);
-  line 6 as written, a* from the target network, is `double_q=False`. Why: with the CartPole preset
-  (C = 100, 50k steps) line 6 as written diverged on 2 of 6 seeds (seeds 2 and 4): after the policy reached
-  500 the mean quantile climbed past 1 / (1 - gamma) = 100, the largest possible return, and the return
-  fell to 65-245; the max over two nearly equal action values keeps picking the noisier one. With double
-  Q, seeds 0-4 ended at 430-493 (0, 1, 3 and 5 without it: 448-475; sb3-contrib, which follows line 6,
-  had 5 of 5 seeds at 470-500). Neither gradient clipping (norm 10; seed 4 fell to 306) nor Adam's epsilon
-  0.01 / 32 (`adam_eps`; seed 2 fell to 160) stopped the divergence. The thesis's stability study (its
-  Fig. 4.3) used line 6 as written: reproduce it with `double_q=False`.
+- Adam's epsilon is 0.01 / batch_size (`adam_eps=None`), the QR-DQN paper's 0.01 / 32 at its batch of 32,
+  scaled with the batch as sb3-contrib does. torch's 1e-8 made the CartPole preset (C = 100, 50k steps,
+  line 6 as written) diverge on 2 of 6 seeds: after the policy reached 500 the mean quantile climbed past
+  1 / (1 - gamma) = 100, the largest possible return, and the return fell to 65-245 (seeds 2 and 4; the
+  other four ended at 448-475). With 0.01 / 256 seeds 0, 1, 2 and 4 ended at 500.0, 460.9, 479.6 and 486.1,
+  sb3-contrib's range (470-500 on seeds 0-4). It is an empirical choice, not a tuned optimum: 0.01 / 32
+  (8x larger) left seed 2 at 198.0. (A plausible reason for the 1e-8 drift: Adam then rescales even
+  vanishing gradients to full lr-sized steps once the TD errors are small.)
+- a* is the argmax of the target network's mean, as line 6 writes (`double_q=False`, default, as
+  sb3-contrib). `double_q=True` chooses a* with the online network and reads its atoms from the target
+  (double Q-learning, van Hasselt et al. 2016); with epsilon 1e-8 it had stopped the divergence above
+  (seeds 0-4: 430-493).
 
 Run: python -m dsac.qrdqn --env cartpole --total-steps 50000
 """
@@ -68,8 +71,8 @@ class QRDQNConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size (SB3 `learning_rate`, thesis `lr`)."""
-    adam_eps: float = 1e-8
-    """Adam's epsilon (torch's default; the QR-DQN and IQN papers used 0.01 / 32)."""
+    adam_eps: float | None = None
+    """Adam's epsilon; None: 0.01 / batch_size (the QR-DQN and IQN papers' 0.01 / 32 at batch 32; sb3-contrib)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -98,8 +101,8 @@ class QRDQNConfig:
     """Huber threshold of the quantile Huber loss; 0: plain quantile regression loss (thesis kappa)."""
     max_grad_norm: float | None = None
     """Clip the gradient norm to this value; None disables clipping (the thesis does not clip)."""
-    double_q: bool = True
-    """a* of the target from the online network's mean (double Q-learning); False: the target's (Alg. 2.1)."""
+    double_q: bool = False
+    """a* from the online network's mean (double Q-learning); False: the target network's (Alg. 2.1 line 6)."""
     act_with_target: bool = False
     """Act greedily w.r.t. the target network, as Algorithm 2.1 line 3 writes; False: online network."""
     seed: int = 0
@@ -524,7 +527,8 @@ class QRDQN:
         torch.manual_seed(cfg.seed)
         self.q_net = MLP(n_obs, cfg.hidden_sizes, n_actions * cfg.n_quantiles).to(self.device)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+        adam_eps = cfg.adam_eps if cfg.adam_eps is not None else 0.01 / cfg.batch_size
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.learning_rate, eps=adam_eps,
                                           fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, n_actions=n_actions,
                                    seed=cfg.seed, device=self.device)
@@ -548,7 +552,7 @@ class QRDQN:
             raise ValueError(f"QRDQN: needs a flat Box observation space, got {obs_space}")
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
-            (cfg.adam_eps > 0, f"adam_eps must be > 0, got {cfg.adam_eps}"),
+            (cfg.adam_eps is None or cfg.adam_eps > 0, f"adam_eps must be > 0 or None, got {cfg.adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,

@@ -31,6 +31,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,8 +229,19 @@ def _read_json(path: Path):
 
 
 def _variant_key(variant: str):
+    """Algorithms in ALGO_ORDER, then override tags in natural order (C=1, 2, 10, 20, not 1, 10, 2, 20)."""
     algo = variant.split(" [")[0]
-    return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), variant)
+    natural = tuple((0, float(part), "") if _is_number(part) else (1, 0.0, part)
+                    for part in re.split(r"(-?\d+(?:\.\d+)?(?:e-?\d+)?)", variant) if part)
+    return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), natural)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _n_label(counts) -> str:
@@ -285,6 +297,22 @@ def comparisons(data: EnvData, extra: list[tuple[str, str]] = ()) -> list[tuple[
     return sorted(pairs, key=lambda p: (_variant_key(p[1]), _variant_key(p[0])))
 
 
+def curve_panels(data: EnvData, panel_by: str) -> dict[str, list[str]]:
+    """Panel title -> the variants drawn in it: 'none' one panel; 'algo' a panel per algorithm (a curve per
+    override tag); 'tag' a panel per override tag, e.g. each C (a curve per algorithm, thesis Figs. 4.3, 4.4)."""
+    variants = sorted(data.curves, key=_variant_key)
+    if panel_by == "none":
+        return {"": variants}
+    panels: dict[str, list[str]] = {}
+    if panel_by == "algo":
+        for v in variants:
+            panels.setdefault(data.runs[v][0].algo, []).append(v)
+    else:
+        for v in sorted(variants, key=lambda v: (_variant_key(data.runs[v][0].tag), _variant_key(v))):
+            panels.setdefault(data.runs[v][0].tag or "defaults", []).append(v)
+    return panels
+
+
 def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_by: str, title: str) -> Path:
     import matplotlib
 
@@ -292,19 +320,19 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     import matplotlib.pyplot as plt
 
     variants = sorted(data.curves, key=_variant_key)
-    if panel_by == "algo":
-        panels: dict[str, list[str]] = {}
-        for v in variants:
-            panels.setdefault(data.runs[v][0].algo, []).append(v)
-    else:
-        panels = {"": variants}
+    panels = curve_panels(data, panel_by)
+    algos = list(dict.fromkeys(data.runs[v][0].algo for v in variants))
     fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.5), squeeze=False, sharey=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, (name, members) in zip(axes[0], panels.items(), strict=True):
         for i, variant in enumerate(members):
             mean, lo, hi = mean_ci(data.curves[variant], confidence)
-            color = colors[i % len(colors)]
-            label = variant if panel_by != "algo" else (data.runs[variant][0].tag or variant)
+            run = data.runs[variant][0]
+            if panel_by == "tag":  # an algorithm keeps its colour in every panel
+                color, label = colors[algos.index(run.algo) % len(colors)], run.algo
+            else:
+                color = colors[i % len(colors)]
+                label = variant if panel_by != "algo" else (run.tag or variant)
             ax.plot(data.x, mean, color=color, lw=1.6, label=f"{label} (n={len(data.curves[variant])})")
             ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_xlabel("env steps")
@@ -436,8 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--confidence", type=float, default=0.95)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     p.add_argument("--points", type=int, default=1000, help="points per plotted curve")
-    p.add_argument("--panel-by", choices=("none", "algo"), default="none",
-                   help="algo: one panel per algorithm with a curve per override tag (as thesis Fig. 4.3)")
+    p.add_argument("--panel-by", choices=("none", "algo", "tag"), default="none",
+                   help="algo: a panel per algorithm, a curve per override tag; tag: a panel per override tag "
+                        "(e.g. each C), a curve per algorithm (as thesis Figs. 4.3, 4.4)")
     p.add_argument("--envs", nargs="+", help="only these envs (run-dir names)")
     p.add_argument("--algos", nargs="+", help="only these algorithms")
     p.add_argument("--compare", action="append", default=[], metavar="X:Y",

@@ -414,6 +414,8 @@ def test_forward_is_the_hadamard_product_of_the_embeddings(embedding, final):
         dict(embedding_dim=0),
         dict(num_cosines=0),
         dict(kappa=-1.0),
+        dict(adam_eps=0.0),
+        dict(adam_eps=-1e-8),
         dict(state_hidden_sizes=(0,)),
         dict(risk="neutral:1"),
     ],
@@ -450,3 +452,10 @@ def test_iqn_learns_cartpole():
     }
     print("IQN last-20 means:", means)
     assert all(v >= 300 for v in means.values()), means
+
+
+def test_adam_eps_defaults_to_0_01_over_batch_size():
+    # the QR-DQN / IQN papers' 0.01 / 32 at their batch of 32, scaled as sb3-contrib does
+    assert IQN("cartpole", **TINY).optimizer.param_groups[0]["eps"] == 0.01 / TINY["batch_size"]
+    assert IQN("cartpole").optimizer.param_groups[0]["eps"] == 0.01 / 256
+    assert IQN("cartpole", **TINY, adam_eps=1e-8).optimizer.param_groups[0]["eps"] == 1e-8

@@ -153,3 +153,27 @@ def test_overall_row_with_several_envs(tmp_path):
     summary = (root / "plots" / "summary.md").read_text()
     assert "## all 2 envs (scores min-max normalised per env over all its runs)" in summary
     assert "| qrdqn > dqn | 6 vs 6 | 1.000" in summary
+
+
+def test_variants_sort_by_algorithm_then_numbers_in_natural_order():
+    variants = ["iqn [target_update_interval=2]", "dqn [target_update_interval=100]", "qrdqn [lr=1e-3]",
+                "dqn [target_update_interval=1]", "qrdqn [lr=2.5e-4]", "dqn [target_update_interval=20]", "dqn"]
+    assert sorted(variants, key=plot._variant_key) == [
+        "dqn", "dqn [target_update_interval=1]", "dqn [target_update_interval=20]",
+        "dqn [target_update_interval=100]", "qrdqn [lr=2.5e-4]", "qrdqn [lr=1e-3]", "iqn [target_update_interval=2]"]
+
+
+def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
+    root = tmp_path / "exp"
+    for seed in range(2):
+        for algo in ("iqn", "dqn"):
+            for c in (100, 1, 20):
+                _fake_run(root, "cartpole", algo, seed, [(10, float(c))] * 5, tag=f"target_update_interval={c}")
+    runs = plot.load_runs(root)
+    data = plot.analyse_env("cartpole", runs, window=10, final_window=10, points=20)
+    tags = [f"target_update_interval={c}" for c in (1, 20, 100)]
+    assert plot.curve_panels(data, "tag") == {t: [f"dqn [{t}]", f"iqn [{t}]"] for t in tags}
+    assert plot.curve_panels(data, "algo") == {a: [f"{a} [{t}]" for t in tags] for a in ("dqn", "iqn")}
+    assert list(plot.curve_panels(data, "none")) == [""]
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--panel-by", "tag"]) == 0
+    assert (root / "plots" / "curves_cartpole.png").stat().st_size > 0

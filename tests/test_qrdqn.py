@@ -205,6 +205,8 @@ def test_network_shape_and_presets():
         dict(n_quantiles=0),
         dict(n_quantiles=2.5),
         dict(kappa=-1.0),
+        dict(adam_eps=0.0),
+        dict(adam_eps=-1e-8),
         dict(kappa=float("nan")),
         dict(hidden_sizes=()),
     ],
@@ -249,7 +251,7 @@ def test_qrdqn_learns_cartpole(cartpole_runs):
 
 @pytest.mark.slow
 def test_qrdqn_not_worse_than_sb3_contrib(cartpole_runs):
-    # ours runs with its defaults (double_q=True, see dsac.qrdqn); sb3-contrib follows Algorithm 2.1 line 6
+    # both follow Algorithm 2.1 line 6 with Adam epsilon 0.01 / batch_size (ours: the defaults)
     gym = pytest.importorskip("gymnasium")
     sb3_contrib = pytest.importorskip("sb3_contrib")
     theirs = []
@@ -279,3 +281,10 @@ def test_qrdqn_not_worse_than_sb3_contrib(cartpole_runs):
     ours = list(cartpole_runs.values())
     print(f"QRDQN last-20 means: ours {ours}, sb3-contrib {theirs}")
     assert np.mean(ours) >= np.mean(theirs) - np.std(theirs), (ours, theirs)
+
+
+def test_adam_eps_defaults_to_0_01_over_batch_size():
+    # the QR-DQN / IQN papers' 0.01 / 32 at their batch of 32, scaled as sb3-contrib does
+    assert QRDQN("cartpole", **TINY).optimizer.param_groups[0]["eps"] == 0.01 / TINY["batch_size"]
+    assert QRDQN("cartpole").optimizer.param_groups[0]["eps"] == 0.01 / 256
+    assert QRDQN("cartpole", **TINY, adam_eps=1e-8).optimizer.param_groups[0]["eps"] == 1e-8
