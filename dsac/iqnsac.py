@@ -47,9 +47,9 @@ Choices where the thesis is silent or ambiguous (each a config field or document
   `"cosine"`: the IQN paper's ReLU(Linear(cos(pi i tau), i = 0..63)). q_s ends in a linear layer of width
   `embedding_dim` (the tables end q_s and q_q in Linear layers); `state_hidden_sizes` are the hidden
   widths before it (may be empty: Table A.23's q_s is one Linear), `final_hidden_sizes` those of q_c.
-- The remaining choices (tau_pi copy, kappa = 1, loss sums, log pi of the env action, warm-up, order
-  of the updates, no critic weight gradients in the actor step, batched critics, `terminated` only)
-  are those of dsac.qrsac.
+- The remaining choices (tau_pi copy, kappa = 1, the critics' Adam epsilon, loss sums, log pi of the env
+  action, warm-up, order of the updates, no critic weight gradients in the actor step, batched critics,
+  `terminated` only) are those of dsac.qrsac.
 - `precision="bf16"` runs the network passes of the updates under bf16 autocast with fp32 master
   weights and fp32 losses (quantile losses, sorting, log-probabilities); fp32 is the default.
 
@@ -93,6 +93,8 @@ class IQNSACConfig:
 
     learning_rate: float = 1.5e-4
     """Adam step size of the actor and the critics (thesis `lr`)."""
+    critic_adam_eps: float | None = 1e-8
+    """Adam epsilon of the critics (torch's default, as SAC / TQC); None: 0.01 / batch_size (as QR-DQN)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -163,6 +165,8 @@ class DiscreteIQNSACConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size of the actor and the critics (thesis `lr`)."""
+    critic_adam_eps: float | None = 1e-8
+    """Adam epsilon of the critics (torch's default); None: 0.01 / batch_size (as QR-DQN)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -1082,7 +1086,9 @@ class _SoftAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.temperature = Temperature(cfg.alpha).to(device)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.learning_rate, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.learning_rate, fused=True)
+        critic_eps = cfg.critic_adam_eps if cfg.critic_adam_eps is not None else 0.01 / cfg.batch_size
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.learning_rate,
+                                                 eps=critic_eps, fused=True)
         self.alpha_optimizer = (torch.optim.Adam(self.temperature.parameters(), lr=cfg.alpha_lr)
                                 if cfg.learn_alpha else None)
         self.buffer = self._make_buffer()
@@ -1109,6 +1115,8 @@ class _SoftAgent:
         sizes_ok = lambda sizes: len(sizes) > 0 and all(int(h) >= 1 for h in sizes)  # noqa: E731
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
+            (cfg.critic_adam_eps is None or cfg.critic_adam_eps > 0,
+             f"critic_adam_eps must be > 0 or None, got {cfg.critic_adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,

@@ -41,6 +41,10 @@ Choices where the thesis is silent or ambiguous (each a config field or document
 - `tau_pi` (note 2): a slowly moving policy copy phi^- samples the next actions a'' of the target;
   `tau_pi=1` is plain SAC (no copy). The policy that acts and that L_pi trains is always phi.
 - kappa is not in the thesis tables: kappa=1 (as QR-DQN, TQC); the Huber part is divided by kappa.
+- Adam's epsilon of the critics is torch's 1e-8 (as SAC and TQC); `critic_adam_eps=None` is QR-DQN's
+  0.01 / batch_size (dsac.qrdqn's default, which fixed its CartPole divergence). For Discrete IQNSAC
+  (CartPole, C = 20) it only moved the failure: seed 2 rose from about 280 to 466.4 at 50k steps, seeds 0
+  and 1 fell from about 400 to 262.8 and 209.2.
 - The loss sums over the N online quantiles, averages over the target atoms and the batch, and sums over
   the critics (as SAC's critic loss).
 - Continuous: log pi is the density of the env action (tanh-squashed Gaussian, affine map onto the Box,
@@ -95,6 +99,8 @@ class QRSACConfig:
 
     learning_rate: float = 1.5e-4
     """Adam step size of the actor and the critics (thesis `lr`)."""
+    critic_adam_eps: float | None = 1e-8
+    """Adam epsilon of the critics (torch's default, as SAC / TQC); None: 0.01 / batch_size (as QR-DQN)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -149,6 +155,8 @@ class DiscreteQRSACConfig:
 
     learning_rate: float = 2.5e-4
     """Adam step size of the actor and the critics (thesis `lr`)."""
+    critic_adam_eps: float | None = 1e-8
+    """Adam epsilon of the critics (torch's default); None: 0.01 / batch_size (as QR-DQN)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -924,7 +932,9 @@ class _SoftAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.temperature = Temperature(cfg.alpha).to(device)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.learning_rate, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.learning_rate, fused=True)
+        critic_eps = cfg.critic_adam_eps if cfg.critic_adam_eps is not None else 0.01 / cfg.batch_size
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.learning_rate,
+                                                 eps=critic_eps, fused=True)
         self.alpha_optimizer = (torch.optim.Adam(self.temperature.parameters(), lr=cfg.alpha_lr)
                                 if cfg.learn_alpha else None)
         self.buffer = self._make_buffer()
@@ -951,6 +961,8 @@ class _SoftAgent:
         sizes_ok = lambda sizes: len(sizes) > 0 and all(int(h) >= 1 for h in sizes)  # noqa: E731
         checks = [
             (cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}"),
+            (cfg.critic_adam_eps is None or cfg.critic_adam_eps > 0,
+             f"critic_adam_eps must be > 0 or None, got {cfg.critic_adam_eps}"),
             (0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"),
             (cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"),
             (cfg.buffer_size >= cfg.batch_size,
