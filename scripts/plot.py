@@ -322,9 +322,13 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     variants = sorted(data.curves, key=_variant_key)
     panels = curve_panels(data, panel_by)
     algos = list(dict.fromkeys(data.runs[v][0].algo for v in variants))
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.5), squeeze=False, sharey=True)
+    ncols = len(panels) if len(panels) <= 3 else math.ceil(len(panels) / 2)  # 4 panels: 2 x 2
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.5 * nrows), squeeze=False, sharey=True)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (name, members) in zip(axes[0], panels.items(), strict=True):
+    for ax, (name, members) in zip(axes.flat, panels.items()):
         for i, variant in enumerate(members):
             mean, lo, hi = mean_ci(data.curves[variant], confidence)
             run = data.runs[variant][0]
@@ -340,7 +344,8 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=9)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-    axes[0][0].set_ylabel(f"episode return ({window}-step moving average)")
+    for row in axes:
+        row[0].set_ylabel(f"episode return ({window}-step moving average)")
     counts = [len(c) for c in data.curves.values()]
     fig.suptitle(f"{title}{data.env}: mean and {confidence:.0%} CI over "
                  f"n = {_n_label(counts)} runs per curve")
