@@ -228,20 +228,16 @@ def _read_json(path: Path):
         return None
 
 
+def _natural_key(text: str) -> tuple:
+    """Sort key that orders the numbers inside `text` by value: C=1, 2, 10, 20 (not 1, 10, 2, 20)."""
+    parts = re.split(r"(-?\d+(?:\.\d+)?(?:e-?\d+)?)", text)  # text, number, text, ..., text
+    return tuple((0, float(p), "") if i % 2 else (1, 0.0, p) for i, p in enumerate(parts))
+
+
 def _variant_key(variant: str):
-    """Algorithms in ALGO_ORDER, then override tags in natural order (C=1, 2, 10, 20, not 1, 10, 2, 20)."""
+    """Algorithms in ALGO_ORDER, then their override tags in natural order."""
     algo = variant.split(" [")[0]
-    natural = tuple((0, float(part), "") if _is_number(part) else (1, 0.0, part)
-                    for part in re.split(r"(-?\d+(?:\.\d+)?(?:e-?\d+)?)", variant) if part)
-    return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), natural)
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+    return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), _natural_key(variant))
 
 
 def _n_label(counts) -> str:
@@ -308,7 +304,7 @@ def curve_panels(data: EnvData, panel_by: str) -> dict[str, list[str]]:
         for v in variants:
             panels.setdefault(data.runs[v][0].algo, []).append(v)
     else:
-        for v in sorted(variants, key=lambda v: (_variant_key(data.runs[v][0].tag), _variant_key(v))):
+        for v in sorted(variants, key=lambda v: (_natural_key(data.runs[v][0].tag), _variant_key(v))):
             panels.setdefault(data.runs[v][0].tag or "defaults", []).append(v)
     return panels
 

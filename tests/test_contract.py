@@ -240,3 +240,32 @@ def test_cli_help_lists_every_field(name):
     config = getattr(dsac, name)("cartpole" if CASES[name][0] == "cartpole" else CASES[name][0]).config
     for field in vars(config):
         assert "--" + field.replace("_", "-") in out.stdout, field
+
+
+# agent -> (config field, optimizer attribute, default epsilon; None = 0.01 / batch_size) of the quantile critics
+ADAM_EPS = {
+    "QRDQN": ("adam_eps", "optimizer", None),
+    "IQN": ("adam_eps", "optimizer", None),
+    "QRSAC": ("critic_adam_eps", "critic_optimizer", 1e-8),
+    "DiscreteQRSAC": ("critic_adam_eps", "critic_optimizer", 1e-8),
+    "IQNSAC": ("critic_adam_eps", "critic_optimizer", 1e-8),
+    "DiscreteIQNSAC": ("critic_adam_eps", "critic_optimizer", 1e-8),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ADAM_EPS))
+def test_quantile_critic_adam_eps(name):
+    field, attr, default = ADAM_EPS[name]
+    eps = lambda agent: getattr(agent, attr).param_groups[0]["eps"]  # noqa: E731
+    batch = CASES[name][1]["batch_size"]
+    assert eps(make(name)) == (0.01 / batch if default is None else default)
+    # None is the QR-DQN / IQN papers' 0.01 / 32 at their batch of 32, scaled with the batch (sb3-contrib)
+    assert eps(make(name, **{field: None})) == 0.01 / batch
+    full = getattr(dsac, name)(CASES[name][0])
+    assert eps(full) == (0.01 / full.config.batch_size if default is None else default)
+    assert eps(make(name, **{field: 1e-6})) == 1e-6
+    if attr == "critic_optimizer":  # the actor keeps torch's default
+        assert make(name, **{field: None}).actor_optimizer.param_groups[0]["eps"] == 1e-8
+    for bad in (0.0, -1e-8):
+        with pytest.raises(ValueError, match=f"^{name}.*{field}"):
+            make(name, **{field: bad})

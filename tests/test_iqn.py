@@ -452,10 +452,3 @@ def test_iqn_learns_cartpole():
     }
     print("IQN last-20 means:", means)
     assert all(v >= 300 for v in means.values()), means
-
-
-def test_adam_eps_defaults_to_0_01_over_batch_size():
-    # the QR-DQN / IQN papers' 0.01 / 32 at their batch of 32, scaled as sb3-contrib does
-    assert IQN("cartpole", **TINY).optimizer.param_groups[0]["eps"] == 0.01 / TINY["batch_size"]
-    assert IQN("cartpole").optimizer.param_groups[0]["eps"] == 0.01 / 256
-    assert IQN("cartpole", **TINY, adam_eps=1e-8).optimizer.param_groups[0]["eps"] == 1e-8

@@ -186,12 +186,3 @@ def test_iqnsac_learns_pendulum(seed):
     best, steps = eval_reaches(IQNSAC("pendulum", seed=seed), -250, 20_000)
     print(f"IQNSAC pendulum seed {seed}: eval {best:.1f} at step {steps}")
     assert best >= -250
-
-
-@pytest.mark.parametrize("cls, env", [(IQNSAC, "Pendulum-v1"), (DiscreteIQNSAC, "CartPole-v1")])
-def test_critic_adam_eps(cls, env):
-    eps = lambda agent: agent.critic_optimizer.param_groups[0]["eps"]  # noqa: E731
-    assert eps(cls(env, **TINY)) == 1e-8  # torch's default
-    assert eps(cls(env, **TINY, critic_adam_eps=None)) == 0.01 / TINY["batch_size"]  # QR-DQN's rule
-    with pytest.raises(ValueError, match=f"{cls.__name__}.*critic_adam_eps"):
-        cls(env, **TINY, critic_adam_eps=-1.0)

@@ -281,10 +281,3 @@ def test_qrdqn_not_worse_than_sb3_contrib(cartpole_runs):
     ours = list(cartpole_runs.values())
     print(f"QRDQN last-20 means: ours {ours}, sb3-contrib {theirs}")
     assert np.mean(ours) >= np.mean(theirs) - np.std(theirs), (ours, theirs)
-
-
-def test_adam_eps_defaults_to_0_01_over_batch_size():
-    # the QR-DQN / IQN papers' 0.01 / 32 at their batch of 32, scaled as sb3-contrib does
-    assert QRDQN("cartpole", **TINY).optimizer.param_groups[0]["eps"] == 0.01 / TINY["batch_size"]
-    assert QRDQN("cartpole").optimizer.param_groups[0]["eps"] == 0.01 / 256
-    assert QRDQN("cartpole", **TINY, adam_eps=1e-8).optimizer.param_groups[0]["eps"] == 1e-8

@@ -278,13 +278,3 @@ def test_qrsac_truncate_against_sb3_contrib_tqc():
     spread = max(theirs) - min(theirs)
     print(f"QRSAC {ours} vs TQC {theirs}, TQC spread {spread:.1f}")
     assert statistics.mean(ours) >= statistics.mean(theirs) - max(spread, 1.0)
-
-
-@pytest.mark.parametrize("cls, env", [(QRSAC, "Pendulum-v1"), (DiscreteQRSAC, "CartPole-v1")])
-def test_critic_adam_eps(cls, env):
-    eps = lambda agent: agent.critic_optimizer.param_groups[0]["eps"]  # noqa: E731
-    assert eps(cls(env, **TINY)) == 1e-8  # torch's default
-    assert eps(cls(env, **TINY, critic_adam_eps=None)) == 0.01 / TINY["batch_size"]  # QR-DQN's rule
-    assert cls(env, **TINY, critic_adam_eps=None).actor_optimizer.param_groups[0]["eps"] == 1e-8
-    with pytest.raises(ValueError, match=f"{cls.__name__}.*critic_adam_eps"):
-        cls(env, **TINY, critic_adam_eps=0.0)
