@@ -109,14 +109,22 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> Batch:
         """Draw `batch_size` transitions uniformly with replacement."""
+        return self.take(self.sample_indices(batch_size))
+
+    def sample_indices(self, batch_size: int) -> np.ndarray:
+        """The slots `sample` draws: (batch_size,) int64, uniform with replacement over the stored ones."""
         if batch_size < 1:
             raise ValueError(f"ReplayBuffer.sample: batch_size must be >= 1, got {batch_size}")
         if batch_size > self.size:
             raise ValueError(
                 f"ReplayBuffer.sample: batch_size {batch_size} > {self.size} stored transitions"
             )
-        idx = self.rng.integers(0, self.size, size=batch_size)
-        batch = Batch(*(torch.from_numpy(np.take(a, idx, axis=0)) for a in self._arrays()))  # take: faster than a[idx]
+        return self.rng.integers(0, self.size, size=batch_size)
+
+    def take(self, indices: np.ndarray) -> Batch:
+        """The transitions at `indices` (slots from `sample_indices`) as a Batch on the device."""
+        # np.take: faster than a[indices]
+        batch = Batch(*(torch.from_numpy(np.take(a, indices, axis=0)) for a in self._arrays()))
         if self.device.type != "cpu":
             batch = Batch(*(t.to(self.device) for t in batch))
         return batch

@@ -15,6 +15,12 @@ Choices where the thesis is silent or ambiguous (each is a config field, each is
 - Squared TD error as in line 6 (`loss="mse"`); `loss="huber"` is SB3's smooth-L1.
 - A time-limit truncation bootstraps: d_i is gymnasium's `terminated`, never `truncated`.
 
+Speed (exact, `cache_target_values`): theta^- is fixed for C steps, so max_a' q(s', a', theta^-) of a stored
+transition is a constant between two copies. Right after each copy it is computed once for the whole buffer
+(and for each new transition as it is stored), instead of one target forward per minibatch. With the
+CartPole preset (C=100, batch 256, buffer 10000) that is 10100 rows of target forward per C steps instead
+of 25600; where it would be more work (small C, large buffer) the per-minibatch forward is used.
+
 This file is also the reference for the agent contract that every dsac agent follows (constructor
 errors, learn / predict / evaluate, bit-identical save / load, run directory, CLI); the helpers marked
 "Copied from" in the other agent files are copies of the ones defined here.
@@ -83,6 +89,8 @@ class DQNConfig:
     """Clip the gradient norm to this value; None disables clipping (the thesis does not clip)."""
     act_with_target: bool = False
     """Act greedily w.r.t. the target network, as Algorithm 1.4 line 3 writes; False: online network."""
+    cache_target_values: bool = True
+    """Exact speed-up: max_a' q(s', a', theta^-) of the whole buffer once per copy where that is less work."""
     seed: int = 0
     """Seed of the network initialisation, exploration, replay sampling and the env."""
     device: str = "cpu"
@@ -119,7 +127,7 @@ def dqn_loss(
     q_values: torch.Tensor,
     actions: torch.Tensor,
     rewards: torch.Tensor,
-    next_q_target: torch.Tensor,
+    next_v_target: torch.Tensor,
     terminated: torch.Tensor,
     gamma: float,
     loss: str = "mse",
@@ -127,18 +135,43 @@ def dqn_loss(
     """TD loss of thesis Algorithm 1.4 line 6.
 
     q_values: (B, A) online q(s, .); actions: (B,) int64; rewards, terminated: (B,);
-    next_q_target: (B, A) target-network q(s', .), treated as a constant.
+    next_v_target: (B,) max_a' q(s', a', theta^-) of the target network, treated as a constant.
     Returns the scalar mean over the batch of (y - q(s, a))^2 (or its Huber version),
     y = r + gamma * (1 - terminated) * max_a' q(s', a', theta^-).
     """
     q_sa = q_values.gather(1, actions.long().unsqueeze(1)).squeeze(1)  # (B,)
     with torch.no_grad():
-        target = rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values  # (B,)
+        target = rewards + gamma * (1.0 - terminated) * next_v_target  # (B,)
     if loss == "mse":
         return F.mse_loss(q_sa, target)
     if loss == "huber":
         return F.smooth_l1_loss(q_sa, target)
     raise ValueError(f"dqn_loss: unknown loss {loss!r}; use 'mse' or 'huber'")
+
+
+def fused_adam_step(optimizer: torch.optim.Adam) -> None:
+    """`optimizer.step()` of a fused Adam, calling its fused kernel directly.
+
+    The same update bit for bit (tested), without the ~35 us of Python bookkeeping that `step()` adds
+    around a ~20 us kernel: ~4% of a CartPole DQN train step. Falls back to `optimizer.step()` wherever the
+    shortcut does not apply (first step, several groups, amsgrad, weight decay, hooks, an older torch).
+    """
+    group = optimizer.param_groups[0]
+    if (len(optimizer.param_groups) != 1 or not optimizer.state or not group.get("fused") or group["amsgrad"]
+            or group["weight_decay"] or group["maximize"] or group.get("decoupled_weight_decay")
+            or optimizer._optimizer_step_pre_hooks or optimizer._optimizer_step_post_hooks
+            or not hasattr(torch, "_fused_adam_")):
+        optimizer.step()
+        return
+    params = group["params"]
+    states = [optimizer.state[p] for p in params]
+    steps = [state["step"] for state in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    torch._fused_adam_(params, [p.grad for p in params], [state["exp_avg"] for state in states],
+                       [state["exp_avg_sq"] for state in states], [], steps, amsgrad=False, lr=group["lr"],
+                       beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False,
+                       grad_scale=None, found_inf=None)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -430,6 +463,11 @@ class DQN:
         self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, n_actions=n_actions,
                                    seed=cfg.seed, device=self.device)
         self.rng = np.random.default_rng(cfg.seed)  # exploration
+        # max_a' q(s', a', theta^-) per buffer slot, valid for the current target net (`cache_target_values`);
+        # used where one pass over the buffer per copy costs fewer rows than a target forward per minibatch
+        self._target_values = np.zeros(cfg.buffer_size, dtype=np.float32)
+        rows_per_copy = cfg.target_update_interval * cfg.batch_size * cfg.gradient_steps / cfg.train_freq
+        self._use_target_cache = cfg.cache_target_values and cfg.buffer_size < rows_per_copy
         self.num_timesteps = 0
         self.num_episodes = 0
         self.n_updates = 0
@@ -497,36 +535,54 @@ class DQN:
             actions = np.where(explore, self.rng.integers(self.env.action_space.n, size=len(actions)), actions)
         return actions if batched else int(actions[0])
 
+    def _q_one(self, obs: np.ndarray, net: MLP) -> np.ndarray:
+        """q(obs, .) (A,) of one observation (obs_dim,). On the CPU a numpy forward on views of the live
+        weights (~7x faster than torch's per-op overhead for these tiny products); the same MLP as `net`."""
+        if self.device.type != "cpu":
+            with torch.no_grad():
+                return net(torch.as_tensor(obs, device=self.device).unsqueeze(0))[0].cpu().numpy()
+        x = obs
+        *hidden, last = net.layers
+        for layer in hidden:
+            x = np.maximum(x @ layer.weight.detach().numpy().T + layer.bias.detach().numpy(), 0.0)
+        return x @ last.weight.detach().numpy().T + last.bias.detach().numpy()
+
     def _act(self, obs: np.ndarray) -> int:
         """Algorithm 1.4 line 3: epsilon-greedy w.r.t. the online (or, optionally, the target) network."""
         if self.rng.random() < self.epsilon:
             return int(self.rng.integers(self.env.action_space.n))
         net = self.target_net if self.config.act_with_target else self.q_net
-        # One observation: a numpy forward on views of the live weights (~7x faster than torch's per-op
-        # overhead for these tiny products); the same MLP function as `net(obs)`.
-        if self.device.type != "cpu":
-            return int(self._greedy(obs, net)[0])
-        x = obs
-        *hidden, last = net.layers
-        for layer in hidden:
-            x = np.maximum(x @ layer.weight.detach().numpy().T + layer.bias.detach().numpy(), 0.0)
-        return int(np.argmax(x @ last.weight.detach().numpy().T + last.bias.detach().numpy()))
+        return int(np.argmax(self._q_one(obs, net)))
+
+    def _refresh_target_values(self) -> None:
+        """After a hard copy: max_a' q(s', a', theta^-) of every stored s', in chunks of 4096 rows."""
+        buf = self.buffer
+        with torch.no_grad():
+            for start in range(0, buf.size, 4096):
+                next_obs = torch.from_numpy(buf.next_obs[start:min(start + 4096, buf.size)]).to(self.device)
+                values = self.target_net(next_obs).max(dim=1).values  # (chunk,)
+                self._target_values[start:start + len(values)] = values.cpu().numpy()
 
     # -- learning ------------------------------------------------------------------------------------
 
     def _train_step(self) -> tuple[float, float]:
         """One gradient step on a replay minibatch (Algorithm 1.4 lines 5-7). Returns (loss, mean q)."""
         cfg = self.config
-        batch = self.buffer.sample(cfg.batch_size)
-        with torch.no_grad():
-            next_q = self.target_net(batch.next_obs)  # (B, A)
+        indices = self.buffer.sample_indices(cfg.batch_size)  # (B,)
+        batch = self.buffer.take(indices)
+        if self._use_target_cache:
+            next_v = torch.from_numpy(np.take(self._target_values, indices)).to(self.device)  # (B,)
+        else:
+            with torch.no_grad():
+                next_v = self.target_net(batch.next_obs).max(dim=1).values  # (B,)
         q = self.q_net(batch.obs)  # (B, A)
-        loss = dqn_loss(q, batch.actions, batch.rewards, next_q, batch.terminated, cfg.gamma, cfg.loss)
-        self.optimizer.zero_grad(set_to_none=True)
+        loss = dqn_loss(q, batch.actions, batch.rewards, next_v, batch.terminated, cfg.gamma, cfg.loss)
+        for p in self.q_net.parameters():  # optimizer.zero_grad(set_to_none=True), without its overhead
+            p.grad = None
         loss.backward()
         if cfg.max_grad_norm is not None:
             nn.utils.clip_grad_norm_(self.q_net.parameters(), cfg.max_grad_norm)
-        self.optimizer.step()
+        fused_adam_step(self.optimizer)
         self.n_updates += 1
         loss_value = loss.item()
         if not math.isfinite(loss_value):
@@ -568,6 +624,7 @@ class DQN:
                 action = self._act(self._obs)
                 next_obs, reward, terminated, truncated, _ = self.env.step(action)
                 self.num_timesteps += 1
+                slot = self.buffer.pos
                 try:
                     self.buffer.add(self._obs, action, reward, next_obs, terminated)
                 except ValueError as err:
@@ -575,6 +632,8 @@ class DQN:
                 self._episode_return += float(reward)
                 self._episode_length += 1
                 self._obs = np.asarray(next_obs, dtype=np.float32)
+                if self._use_target_cache:
+                    self._target_values[slot] = self._q_one(self._obs, self.target_net).max()
                 t = self.num_timesteps
                 if t >= cfg.learning_starts and t % cfg.train_freq == 0:
                     for _ in range(cfg.gradient_steps):
@@ -583,6 +642,8 @@ class DQN:
                         q_means.append(q_mean)
                 if t % cfg.target_update_interval == 0:  # Algorithm 1.4 lines 9-10
                     self.target_net.load_state_dict(self.q_net.state_dict())
+                    if self._use_target_cache:
+                        self._refresh_target_values()
                 if terminated or truncated:
                     self.num_episodes += 1
                     self.episodes.append((t, self._episode_return, self._episode_length))
@@ -650,6 +711,7 @@ class DQN:
                 "torch": torch.get_rng_state(),
             },
             "buffer": self.buffer.state_dict(),
+            "target_values": torch.from_numpy(self._target_values[:self.buffer.size].copy()),
         }
 
     def save(self, path) -> None:
@@ -685,6 +747,10 @@ class DQN:
         torch.set_rng_state(state["rng"]["torch"])
         if load_buffer:
             agent.buffer.load_state_dict(state["buffer"])
+            if "target_values" in state:
+                agent._target_values[:agent.buffer.size] = state["target_values"].numpy()
+            elif agent._use_target_cache:  # a checkpoint from before the cache
+                agent._refresh_target_values()
         return agent
 
 

@@ -10,15 +10,15 @@ from dsac.dqn import dqn_loss
 
 def test_loss_hand_computed():
     q = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
-    next_q = torch.tensor([[0.0, 5.0], [2.0, 1.0]], requires_grad=True)
-    args = (q, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]), next_q, torch.tensor([0.0, 1.0]), 0.5)
+    next_v = torch.tensor([5.0, 2.0], requires_grad=True)  # max_a' of the target q [[0, 5], [2, 1]]
+    args = (q, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]), next_v, torch.tensor([0.0, 1.0]), 0.5)
     # targets: 1 + 0.5 * max(0, 5) = 3.5 and 0 (terminal); q(s, a) = 2 and 3; errors 1.5 and -3
     mse = dqn_loss(*args)
     assert mse.item() == pytest.approx((1.5**2 + 3**2) / 2)
     huber = dqn_loss(*args, loss="huber")
     assert huber.item() == pytest.approx(((1.5 - 0.5) + (3 - 0.5)) / 2)
     mse.backward()
-    assert next_q.grad is None  # the target is a constant
+    assert next_v.grad is None  # the target is a constant
     assert torch.allclose(q.grad, torch.tensor([[0.0, -1.5], [3.0, 0.0]]))
     with pytest.raises(ValueError, match="unknown loss"):
         dqn_loss(*args, loss="l1")
@@ -176,13 +176,19 @@ def test_learns_cartpole(seed):
     assert last20(agent.episodes) >= 450
 
 
+# Five seeds: with three, the verdict flipped on float-level changes alone (an exact reordering of the
+# arithmetic moved our seed 0 from 445.6 to 79.3); Huber DQN on CartPole collapses on some seeds, ours and
+# SB3's alike.
+SB3_SEEDS = (0, 1, 2, 3, 4)
+
+
 @pytest.mark.slow
 def test_not_worse_than_sb3():
     from stable_baselines3 import DQN as SB3DQN
     from stable_baselines3.common.monitor import Monitor
 
     ours, theirs = [], []
-    for seed in SEEDS:
+    for seed in SB3_SEEDS:
         # Huber loss and no clipping on both sides: SB3 has no squared-error option
         agent = DQN("cartpole", seed=seed, loss="huber").learn(50_000)
         ours.append(last20(agent.episodes))
@@ -195,3 +201,57 @@ def test_not_worse_than_sb3():
         theirs.append(float(np.mean(env.get_episode_rewards()[-20:])))
     print(f"dsac DQN {ours}, SB3 DQN {theirs}")
     assert np.mean(ours) >= np.mean(theirs) - np.std(theirs)
+
+
+def test_target_cache_is_used_only_where_it_saves_work():
+    assert DQN("cartpole")._use_target_cache  # buffer 10000 < C 100 * batch 256
+    assert not DQN("cartpole", target_update_interval=20)._use_target_cache  # 10000 > 20 * 256
+    assert not DQN("cartpole", cache_target_values=False)._use_target_cache
+    assert not DQN("cartpole", train_freq=4)._use_target_cache  # 10000 * 4 > 100 * 256
+
+
+def test_target_cache_equals_the_target_network():
+    # rows refreshed at the last copy (step 200, torch) and rows stored since (numpy) alike
+    agent = DQN("cartpole", buffer_size=500, learning_starts=64, batch_size=32, target_update_interval=100)
+    agent.learn(730)
+    assert agent._use_target_cache and agent.buffer.size == 500
+    with torch.no_grad():
+        direct = agent.target_net(torch.from_numpy(agent.buffer.next_obs)).max(dim=1).values.numpy()
+    assert np.allclose(agent._target_values, direct, rtol=1e-5, atol=1e-6)
+    assert np.abs(direct).min() > 0.01  # real values, not zeros that would match trivially
+
+
+def test_target_cache_gives_the_same_update():
+    import copy
+
+    cached = DQN("cartpole", buffer_size=500, learning_starts=64, batch_size=32).learn(330)
+    direct = copy.deepcopy(cached)
+    direct._use_target_cache = False
+    for agent in (cached, direct):
+        agent._train_step()
+    for a, b in zip(cached.q_net.parameters(), direct.q_net.parameters()):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert any(not torch.equal(a, b) for a, b in zip(cached.q_net.parameters(), cached.target_net.parameters()))
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"amsgrad": True}, {"weight_decay": 0.1}])
+def test_fused_adam_step_equals_optimizer_step(kwargs):
+    torch.manual_seed(0)
+    net = dqn.MLP(4, (8,), 2)
+    twin = dqn.MLP(4, (8,), 2)
+    twin.load_state_dict(net.state_dict())
+    initial = net.layers[0].weight.detach().clone()
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-2, eps=1e-4, fused=True, **kwargs) for m in (net, twin)]
+    for _ in range(5):
+        x = torch.randn(16, 4)
+        for model in (net, twin):
+            for p in model.parameters():
+                p.grad = None
+            model(x).pow(2).mean().backward()
+        opts[0].step()
+        dqn.fused_adam_step(opts[1])
+    for a, b in zip(net.parameters(), twin.parameters()):
+        assert torch.equal(a, b)
+    for a, b in zip(opts[0].state.values(), opts[1].state.values()):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(net.layers[0].weight, initial)  # the steps did update
