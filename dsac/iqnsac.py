@@ -776,6 +776,32 @@ def discrete_temperature_loss(log_alpha: torch.Tensor, probs: torch.Tensor, log_
 # ----------------------------------------------------------------------------------------------------
 
 
+# Copied from dsac.dqn.fused_adam_step
+def fused_adam_step(optimizer: torch.optim.Adam) -> None:
+    """`optimizer.step()` of a fused Adam, calling its fused kernel directly.
+
+    The same update bit for bit (tested), without the ~35 us of Python bookkeeping that `step()` adds
+    around a ~20 us kernel: ~4% of a CartPole DQN train step. Falls back to `optimizer.step()` wherever the
+    shortcut does not apply (first step, several groups, amsgrad, weight decay, hooks, an older torch).
+    """
+    group = optimizer.param_groups[0]
+    if (len(optimizer.param_groups) != 1 or not optimizer.state or not group.get("fused") or group["amsgrad"]
+            or group["weight_decay"] or group["maximize"] or group.get("decoupled_weight_decay")
+            or optimizer._optimizer_step_pre_hooks or optimizer._optimizer_step_post_hooks
+            or not hasattr(torch, "_fused_adam_")):
+        optimizer.step()
+        return
+    params = group["params"]
+    states = [optimizer.state[p] for p in params]
+    steps = [state["step"] for state in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    torch._fused_adam_(params, [p.grad for p in params], [state["exp_avg"] for state in states],
+                       [state["exp_avg_sq"] for state in states], [], steps, amsgrad=False, lr=group["lr"],
+                       beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False,
+                       grad_scale=None, found_inf=None)
+
+
 # Copied from dsac.dqn.field_docs
 def field_docs(config_cls) -> dict[str, str]:
     """One-line docs of a config dataclass: the string literal under each field."""
@@ -1182,7 +1208,7 @@ class _SoftAgent:
         loss.backward()
         if self.config.max_grad_norm is not None:
             nn.utils.clip_grad_norm_(module.parameters(), self.config.max_grad_norm)
-        optimizer.step()
+        fused_adam_step(optimizer)  # optimizer.step(), bit for bit
 
     def _check_losses(self, loss_q: torch.Tensor, loss_pi: torch.Tensor) -> tuple[float, float]:
         loss_q_value, loss_pi_value = loss_q.item(), loss_pi.item()

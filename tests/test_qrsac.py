@@ -186,17 +186,21 @@ def test_discrete_sample_target_uses_the_agent_generator():
     assert any(not torch.equal(x, y) for x, y in zip(pa, pc))
 
 
-def test_actor_step_leaves_no_critic_weight_gradients():
+def test_actor_step_leaves_no_critic_weight_gradients(monkeypatch):
+    import dsac.qrsac
+
     agent = QRSAC("pendulum", **TINY, critic_rule="truncate:1", n_critics=2).learn(100)
     seen = {}
-    original = agent.critic_optimizer.step
+    original = dsac.qrsac.fused_adam_step
 
-    def record():
-        seen["grads"] = [p.grad.clone() for p in agent.critic.parameters()]
-        original()
+    def record(optimizer):
+        if optimizer is agent.critic_optimizer:
+            seen["grads"] = [p.grad.clone() for p in agent.critic.parameters()]
+        original(optimizer)
 
-    agent.critic_optimizer.step = record
+    monkeypatch.setattr(dsac.qrsac, "fused_adam_step", record)
     agent._train_step()
+    assert "grads" in seen
     # the actor's backward ran after the critic step: critic grads are still exactly the critic loss's
     assert all(torch.equal(g, p.grad) for g, p in zip(seen["grads"], agent.critic.parameters()))
 
