@@ -15,11 +15,12 @@ Choices where the thesis is silent or ambiguous (each is a config field, each is
 - Squared TD error as in line 6 (`loss="mse"`); `loss="huber"` is SB3's smooth-L1.
 - A time-limit truncation bootstraps: d_i is gymnasium's `terminated`, never `truncated`.
 
-Speed (exact, `cache_target_values`): theta^- is fixed for C steps, so max_a' q(s', a', theta^-) of a stored
-transition is a constant between two copies. Right after each copy it is computed once for the whole buffer
-(and for each new transition as it is stored), instead of one target forward per minibatch. With the
-CartPole preset (C=100, batch 256, buffer 10000) that is 10100 rows of target forward per C steps instead
-of 25600; where it would be more work (small C, large buffer) the per-minibatch forward is used.
+Speed (`cache_target_values`, the same targets up to float rounding): theta^- is fixed for C steps, so
+max_a' q(s', a', theta^-) of a stored transition is a constant between two copies. Right after each copy
+it is computed once for the whole buffer (and for each new transition as it is stored), instead of one
+target forward per minibatch. With the CartPole preset (C=100, batch 256, buffer 10000) that is 10100
+rows of target forward per C steps instead of 25600; where it would be more work (small C, large buffer)
+the per-minibatch forward is used.
 
 This file is also the reference for the agent contract that every dsac agent follows (constructor
 errors, learn / predict / evaluate, bit-identical save / load, run directory, CLI); the helpers marked
