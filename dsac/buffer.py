@@ -76,8 +76,9 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, action, reward: float, next_obs, terminated: bool) -> None:
-        """Store one transition. `terminated` is the env's terminal flag, not `terminated or truncated`."""
+    def add(self, obs, action, reward: float, next_obs, terminated: bool) -> int:
+        """Store one transition; returns its slot. `terminated` is the env's terminal flag, not
+        `terminated or truncated`."""
         obs = np.asarray(obs, dtype=np.float32)
         next_obs = np.asarray(next_obs, dtype=np.float32)
         if obs.shape != self.obs_shape or next_obs.shape != self.obs_shape:
@@ -106,6 +107,7 @@ class ReplayBuffer:
         self.terminated[i] = float(bool(terminated))
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        return i
 
     def sample(self, batch_size: int) -> Batch:
         """Draw `batch_size` transitions uniformly with replacement."""

@@ -625,9 +625,8 @@ class DQN:
                 action = self._act(self._obs)
                 next_obs, reward, terminated, truncated, _ = self.env.step(action)
                 self.num_timesteps += 1
-                slot = self.buffer.pos
                 try:
-                    self.buffer.add(self._obs, action, reward, next_obs, terminated)
+                    slot = self.buffer.add(self._obs, action, reward, next_obs, terminated)
                 except ValueError as err:
                     raise ValueError(f"DQN: at step {self.num_timesteps}: {err}") from None
                 self._episode_return += float(reward)

@@ -30,6 +30,8 @@ def test_wrap_around_overwrites_oldest():
     assert len(buf) == 3 and buf.pos == 2
     assert sorted(buf.obs[:, 0].tolist()) == [2.0, 3.0, 4.0]  # 0 and 1 overwritten
     assert buf.obs[0, 0] == 3.0 and buf.obs[1, 0] == 4.0 and buf.obs[2, 0] == 2.0
+    assert buf.add([5.0, 0.0], 0, 0.0, [5.0, 0.0], False) == 2  # add returns the slot it wrote
+    assert buf.obs[2, 0] == 5.0 and buf.add([6.0, 0.0], 0, 0.0, [6.0, 0.0], False) == 0
 
 
 def test_terminated_not_truncated_is_stored():
