@@ -20,7 +20,8 @@ max_a' q(s', a', theta^-) of a stored transition is a constant between two copie
 it is computed once for the whole buffer (and for each new transition as it is stored), instead of one
 target forward per minibatch. With the CartPole preset (C=100, batch 256, buffer 10000) that is 10100
 rows of target forward per C steps instead of 25600; where it would be more work (small C, large buffer)
-the per-minibatch forward is used.
+the per-minibatch forward is used. With the cache, the target y is computed in numpy (the same bits) and
+s' is not read. Acting and each cache entry use a one-row numpy forward on views of the live weights.
 
 This file is also the reference for the agent contract that every dsac agent follows (constructor
 errors, learn / predict / evaluate, bit-identical save / load, run directory, CLI); the helpers marked
@@ -124,25 +125,24 @@ class MLP(nn.Module):
         return F.linear(x, last.weight, last.bias)
 
 
-def dqn_loss(
-    q_values: torch.Tensor,
-    actions: torch.Tensor,
-    rewards: torch.Tensor,
-    next_v_target: torch.Tensor,
-    terminated: torch.Tensor,
-    gamma: float,
-    loss: str = "mse",
-) -> torch.Tensor:
+def dqn_target(rewards, next_v_target, terminated, gamma: float):
+    """TD target y of thesis Algorithm 1.4 line 6: y = r + gamma * (1 - terminated) * max_a' q(s', a', theta^-).
+
+    rewards, next_v_target, terminated: (B,) float32 torch tensors or numpy arrays; returns (B,) of the same
+    kind. Both kinds run the same float32 operations in the same order, so they give the same bits (tested):
+    DQN computes y in numpy where max_a' q(s', a', theta^-) comes from its target-value cache.
+    """
+    return rewards + gamma * (1.0 - terminated) * next_v_target
+
+
+def dqn_loss(q_values: torch.Tensor, actions: torch.Tensor, target: torch.Tensor, loss: str = "mse") -> torch.Tensor:
     """TD loss of thesis Algorithm 1.4 line 6.
 
-    q_values: (B, A) online q(s, .); actions: (B,) int64; rewards, terminated: (B,);
-    next_v_target: (B,) max_a' q(s', a', theta^-) of the target network, treated as a constant.
-    Returns the scalar mean over the batch of (y - q(s, a))^2 (or its Huber version),
-    y = r + gamma * (1 - terminated) * max_a' q(s', a', theta^-).
+    q_values: (B, A) online q(s, .); actions: (B,) int64; target: (B,) y from `dqn_target`, a constant.
+    Returns the scalar mean over the batch of (y - q(s, a))^2 (or its Huber version).
     """
     q_sa = q_values.gather(1, actions.long().unsqueeze(1)).squeeze(1)  # (B,)
-    with torch.no_grad():
-        target = rewards + gamma * (1.0 - terminated) * next_v_target  # (B,)
+    target = target.detach()
     if loss == "mse":
         return F.mse_loss(q_sa, target)
     if loss == "huber":
@@ -478,6 +478,7 @@ class DQN:
         self._episode_length = 0
         self._elapsed = 0.0  # wall seconds spent in learn(), over all sessions
         self._eval_env = None
+        self._numpy_views: dict = {}  # id(net) -> (parameters, their data pointers, numpy views); `_q_one`
 
     def _validate(self) -> None:
         cfg, space = self.config, self.env.action_space
@@ -543,10 +544,21 @@ class DQN:
             with torch.no_grad():
                 return net(torch.as_tensor(obs, device=self.device).unsqueeze(0))[0].cpu().numpy()
         x = obs
-        *hidden, last = net.layers
-        for layer in hidden:
-            x = np.maximum(x @ layer.weight.detach().numpy().T + layer.bias.detach().numpy(), 0.0)
-        return x @ last.weight.detach().numpy().T + last.bias.detach().numpy()
+        *hidden, (weight_t, bias) = self._numpy_layers(net)
+        for hidden_weight_t, hidden_bias in hidden:
+            x = np.maximum(x @ hidden_weight_t + hidden_bias, 0.0)
+        return x @ weight_t + bias
+
+    def _numpy_layers(self, net: MLP) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(W^T, b) numpy views per layer of `net`, sharing memory with its parameters: optimizer steps and
+        load_state_dict write in place, so the views stay current. Rebuilt if a parameter's storage moves
+        (the entry keeps the old parameters alive, so another net under a reused id has other pointers)."""
+        params, pointers, views = self._numpy_views.get(id(net), ((), None, ()))
+        if pointers != [p.data_ptr() for p in params]:
+            params = [p for layer in net.layers for p in (layer.weight, layer.bias)]
+            views = [(layer.weight.detach().numpy().T, layer.bias.detach().numpy()) for layer in net.layers]
+            self._numpy_views[id(net)] = (params, [p.data_ptr() for p in params], views)
+        return views
 
     def _act(self, obs: np.ndarray) -> int:
         """Algorithm 1.4 line 3: epsilon-greedy w.r.t. the online (or, optionally, the target) network."""
@@ -569,15 +581,22 @@ class DQN:
     def _train_step(self) -> tuple[float, float]:
         """One gradient step on a replay minibatch (Algorithm 1.4 lines 5-7). Returns (loss, mean q)."""
         cfg = self.config
-        indices = self.buffer.sample_indices(cfg.batch_size)  # (B,)
-        batch = self.buffer.take(indices)
-        if self._use_target_cache:
-            next_v = torch.from_numpy(np.take(self._target_values, indices)).to(self.device)  # (B,)
+        buf = self.buffer
+        indices = buf.sample_indices(cfg.batch_size)  # (B,)
+        if self._use_target_cache:  # y in numpy from the cached max_a' q(s', a', theta^-); s' is not read
+            obs = torch.from_numpy(np.take(buf.obs, indices, axis=0)).to(self.device)  # (B, obs_dim)
+            actions = torch.from_numpy(np.take(buf.actions, indices)).to(self.device)  # (B,)
+            target = dqn_target(np.take(buf.rewards, indices), np.take(self._target_values, indices),
+                                np.take(buf.terminated, indices), cfg.gamma)  # (B,)
+            target = torch.from_numpy(target).to(self.device)
         else:
+            batch = buf.take(indices)
+            obs, actions = batch.obs, batch.actions
             with torch.no_grad():
                 next_v = self.target_net(batch.next_obs).max(dim=1).values  # (B,)
-        q = self.q_net(batch.obs)  # (B, A)
-        loss = dqn_loss(q, batch.actions, batch.rewards, next_v, batch.terminated, cfg.gamma, cfg.loss)
+                target = dqn_target(batch.rewards, next_v, batch.terminated, cfg.gamma)  # (B,)
+        q = self.q_net(obs)  # (B, A)
+        loss = dqn_loss(q, actions, target, cfg.loss)
         for p in self.q_net.parameters():  # optimizer.zero_grad(set_to_none=True), without its overhead
             p.grad = None
         loss.backward()

@@ -443,10 +443,22 @@ def submit_all(executor, fn, items) -> list[cf.Future]:
 
 @dataclass
 class Progress:
+    """Env steps counted per run for the progress bar; a run's count never goes down.
+
+    A resumed run first cuts episodes.csv back to its checkpoint, so the step read from the file drops for a
+    while; counting that as negative progress made the bar show a negative rate and ETA. The stretch between
+    the checkpoint and the old end of the file is counted once."""
+
     steps: dict = field(default_factory=dict)  # run_dir -> steps seen
 
     def total(self) -> int:
         return sum(self.steps.values())
+
+    def advance(self, run_dir: str, steps: int) -> int:
+        """Record that `run_dir` has reached `steps`; return how many steps that adds to the total (>= 0)."""
+        old = self.steps.get(run_dir, 0)
+        self.steps[run_dir] = max(old, steps)
+        return self.steps[run_dir] - old
 
 
 def check_specs(runs: list[RunSpec]) -> None:
@@ -504,16 +516,14 @@ def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = 
                     failed[spec.run_dir] = f"{type(err).__name__}: {err}"
                     steps = min(last_step(spec.run_dir), spec.total_steps)
                     bar.write(f"FAILED {spec.run_dir}: {failed[spec.run_dir]} (log: {spec.run_dir}/run.log)")
-                bar.update(steps - seen.steps[spec.run_dir])
-                seen.steps[spec.run_dir] = steps
+                bar.update(seen.advance(spec.run_dir, steps))
             running = 0
             for future in pending:
                 if future.running():
                     running += 1
                     spec = futures[future]
                     steps = min(last_step(spec.run_dir), spec.total_steps)
-                    bar.update(steps - seen.steps[spec.run_dir])
-                    seen.steps[spec.run_dir] = steps
+                    bar.update(seen.advance(spec.run_dir, steps))
             # A process pool hands one run more than it has workers to its queue: count no more than workers.
             postfix(min(running, getattr(executor, "_max_workers", running)))
             bar.refresh()

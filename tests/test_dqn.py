@@ -5,14 +5,16 @@ import torch
 from learning import last20
 
 from dsac import DQN, dqn
-from dsac.dqn import dqn_loss
+from dsac.dqn import dqn_loss, dqn_target
 
 
 def test_loss_hand_computed():
     q = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
     next_v = torch.tensor([5.0, 2.0], requires_grad=True)  # max_a' of the target q [[0, 5], [2, 1]]
-    args = (q, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]), next_v, torch.tensor([0.0, 1.0]), 0.5)
+    target = dqn_target(torch.tensor([1.0, 0.0]), next_v, torch.tensor([0.0, 1.0]), 0.5)
     # targets: 1 + 0.5 * max(0, 5) = 3.5 and 0 (terminal); q(s, a) = 2 and 3; errors 1.5 and -3
+    assert target.tolist() == [3.5, 0.0]
+    args = (q, torch.tensor([1, 0]), target)
     mse = dqn_loss(*args)
     assert mse.item() == pytest.approx((1.5**2 + 3**2) / 2)
     huber = dqn_loss(*args, loss="huber")
@@ -22,6 +24,19 @@ def test_loss_hand_computed():
     assert torch.allclose(q.grad, torch.tensor([[0.0, -1.5], [3.0, 0.0]]))
     with pytest.raises(ValueError, match="unknown loss"):
         dqn_loss(*args, loss="l1")
+
+
+def test_target_in_numpy_has_the_bits_of_the_torch_one():
+    # DQN's target-value cache computes y in numpy; the torch path (no cache) must give the same bits
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=1000).astype(np.float32)
+    next_v = (rng.normal(size=1000) * 30).astype(np.float32)
+    terminated = (rng.random(1000) < 0.1).astype(np.float32)
+    y_numpy = dqn_target(rewards, next_v, terminated, 0.99)
+    y_torch = dqn_target(*(torch.from_numpy(a) for a in (rewards, next_v, terminated)), 0.99)
+    assert y_numpy.dtype == np.float32
+    assert torch.equal(torch.from_numpy(y_numpy), y_torch)
+    assert np.all(y_numpy[terminated == 1] == rewards[terminated == 1])
 
 
 def test_epsilon_schedule():
@@ -76,6 +91,30 @@ def test_greedy_acting_matches_the_network_after_training():
         q = agent.q_net(torch.from_numpy(obs))
     assert [agent._act(o) for o in obs] == q.argmax(dim=1).tolist()
     assert (q.max(dim=1).values - q.min(dim=1).values).min() > 0  # no ties that could hide a mismatch
+
+
+def test_numpy_forward_follows_the_parameters_however_they_change(tmp_path):
+    # _q_one caches numpy views of the weights: they must follow Adam's in-place steps, the hard target copy,
+    # a parameter whose storage is replaced, and a loaded checkpoint
+    obs = np.random.default_rng(1).normal(size=(20, 4)).astype(np.float32)
+
+    def check(agent):
+        for net in (agent.q_net, agent.target_net):
+            with torch.no_grad():
+                expected = net(torch.from_numpy(obs)).numpy()
+            got = np.stack([agent._q_one(o, net) for o in obs])
+            assert np.allclose(got, expected, rtol=1e-5, atol=1e-6)
+
+    agent = DQN("cartpole", learning_starts=32, batch_size=32, target_update_interval=50).learn(40)
+    check(agent)
+    before = agent._q_one(obs[0], agent.target_net)
+    agent.learn(200)  # Adam steps and hard copies into the target net, all in place
+    assert not np.allclose(agent._q_one(obs[0], agent.target_net), before)
+    check(agent)
+    agent.q_net.layers[0].weight.data = torch.randn_like(agent.q_net.layers[0].weight)  # new storage
+    check(agent)
+    agent.save(tmp_path / "a.pt")
+    check(DQN.load(tmp_path / "a.pt"))
 
 
 def test_hard_target_update_every_c_steps():

@@ -48,6 +48,16 @@ def test_parsing():
         {"a": 1, "b": "x"}, {"a": 1, "b": "y"}, {"a": 2, "b": "x"}, {"a": 2, "b": "y"}]
 
 
+def test_progress_never_goes_back_when_a_resumed_run_cuts_its_csv():
+    # A run interrupted at step 3200 with its last checkpoint at 3000: on resume episodes.csv is cut back to
+    # 3000, then grows again. The bar's total must not fall (it showed a negative rate and ETA before).
+    seen = experiment.Progress({"a": 3200, "b": 500})
+    increments = [seen.advance("a", s) for s in (3000, 3000, 3100, 3300, 4000)]
+    assert increments == [0, 0, 0, 100, 700]
+    assert seen.total() == 4000 + 500
+    assert seen.advance("c", 50) == 50  # a run not seen before starts from 0
+
+
 def test_build_runs_dirs_and_order(tmp_path):
     groups = [dict(algos=["dqn", "qrdqn"], envs=["cartpole", "dsac/CruiseControl-v0"], seeds=2,
                    total_steps=100, overrides={"gamma": 0.9}, grid={"target_update_interval": [1, 20]})]
