@@ -126,7 +126,7 @@ class MLP(nn.Module):
 
 
 def dqn_target(rewards, next_v_target, terminated, gamma: float):
-    """TD target y of thesis Algorithm 1.4 line 6: y = r + gamma * (1 - terminated) * max_a' q(s', a', theta^-).
+    """TD target of thesis Algorithm 1.4 line 6: y = r + gamma * (1 - terminated) * max_a' q(s', a', theta^-).
 
     rewards, next_v_target, terminated: (B,) float32 torch tensors or numpy arrays; returns (B,) of the same
     kind. Both kinds run the same float32 operations in the same order, so they give the same bits (tested):
@@ -135,7 +135,8 @@ def dqn_target(rewards, next_v_target, terminated, gamma: float):
     return rewards + gamma * (1.0 - terminated) * next_v_target
 
 
-def dqn_loss(q_values: torch.Tensor, actions: torch.Tensor, target: torch.Tensor, loss: str = "mse") -> torch.Tensor:
+def dqn_loss(q_values: torch.Tensor, actions: torch.Tensor, target: torch.Tensor,
+             loss: str = "mse") -> torch.Tensor:
     """TD loss of thesis Algorithm 1.4 line 6.
 
     q_values: (B, A) online q(s, .); actions: (B,) int64; target: (B,) y from `dqn_target`, a constant.
