@@ -161,7 +161,7 @@ class IQNSACConfig:
 
 @dataclass
 class DiscreteIQNSACConfig:
-    """Discrete IQNSAC hyperparameters. Defaults: thesis Table A.6 (CartPole-v1), with C = 20."""
+    """Discrete IQNSAC hyperparameters. Defaults: thesis Table A.6 (CartPole-v1) and C = 10 (see presets)."""
 
     learning_rate: float = 2.5e-4
     """Adam step size of the actor and the critics (thesis `lr`)."""
@@ -179,7 +179,7 @@ class DiscreteIQNSACConfig:
     """Env steps between two rounds of gradient steps."""
     gradient_steps: int = 1
     """Gradient steps per round."""
-    target_update_interval: int = 20
+    target_update_interval: int = 10
     """Env steps between two Polyak updates of the target copies (thesis inertia `C`)."""
     tau: float = 0.05
     """Polyak coefficient of the critic target (thesis `tau`); 1 = hard copy."""
@@ -254,10 +254,12 @@ PRESETS: dict[str, dict] = {
     ),
 }
 
-# DiscreteIQNSAC: thesis Tables A.6 (CartPole-v1; C is not in the table: 20), A.9 (cruise control) and
-# A.15 (lane keeping relative).
+# DiscreteIQNSAC: thesis Tables A.6 (CartPole-v1), A.9 (cruise control) and A.15 (lane keeping relative).
+# CartPole's C is not in Table A.6 (Fig. 4.4 sweeps it): 10. At C = 20 the thesis sees Discrete IQNSAC "drop
+# it again after the initial high", and ours reached a last-20 mean of 400 within 50k steps on 2 of seeds
+# 0-2 (seed 2 stayed near 200-280), against all three at C = 10 (best last-20 means 500, 500, 429).
 DISCRETE_PRESETS: dict[str, dict] = {
-    "cartpole": dict(target_update_interval=20, target_entropy=0.4, alpha=0.12, learning_rate=2.5e-4,
+    "cartpole": dict(target_update_interval=10, target_entropy=0.4, alpha=0.12, learning_rate=2.5e-4,
                      alpha_lr=1e-4, tau=0.05, tau_pi=0.005, actor_hidden_sizes=(256, 256), num_tau_samples=25,
                      num_tau_prime_samples=25, num_quantile_samples=25, embedding_dim=128,
                      state_hidden_sizes=(128,), final_hidden_sizes=()),

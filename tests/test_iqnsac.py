@@ -163,7 +163,7 @@ def test_presets_build_on_their_envs():
     for alias, preset in iqnsac.DISCRETE_PRESETS.items():
         agent = DiscreteIQNSAC(alias)
         assert all(getattr(agent.config, k) == v for k, v in preset.items()), alias
-    assert DiscreteIQNSAC("cartpole").config.target_update_interval == 20
+    assert DiscreteIQNSAC("cartpole").config.target_update_interval == 10
     low = DiscreteIQNSAC("lanekeeping-relative", **iqnsac.LOWER_CAPACITY)
     assert low.config.max_grad_norm == 1.0 and low.config.final_hidden_sizes == (512,)
     assert iqnsac.agent_for("pendulum")[0] is IQNSAC and iqnsac.agent_for("cartpole")[0] is DiscreteIQNSAC
@@ -175,7 +175,10 @@ def test_presets_build_on_their_envs():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_discrete_iqnsac_learns_cartpole(seed):
-    mean, steps = last20_reaches(DiscreteIQNSAC("cartpole", seed=seed, target_update_interval=20), 400, 50_000)
+    # C = 10, the preset's (see dsac.iqnsac.DISCRETE_PRESETS): at C = 20 seed 2 stays below 400 within 50k
+    # steps with either discrete_target, as the thesis's Fig. 4.4 has Discrete IQNSAC drop at C = 20
+    agent = DiscreteIQNSAC("cartpole", seed=seed, target_update_interval=10)
+    mean, steps = last20_reaches(agent, 400, 50_000)
     print(f"DiscreteIQNSAC cartpole seed {seed}: last-20 mean {mean:.1f} at step {steps}")
     assert mean >= 400
 
