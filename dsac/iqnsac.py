@@ -257,7 +257,7 @@ PRESETS: dict[str, dict] = {
 # DiscreteIQNSAC: thesis Tables A.6 (CartPole-v1), A.9 (cruise control) and A.15 (lane keeping relative).
 # CartPole's C is not in Table A.6 (Fig. 4.4 sweeps it): 10. At C = 20 the thesis sees Discrete IQNSAC "drop
 # it again after the initial high", and ours reached a last-20 mean of 400 within 50k steps on 2 of seeds
-# 0-2 (seed 2 stayed near 200-280), against all three at C = 10 (best last-20 means 500, 500, 429).
+# 0-2 (mixture target: seed 2 stayed near 200-280; "sample": seed 1 failed), against all three at C = 10.
 DISCRETE_PRESETS: dict[str, dict] = {
     "cartpole": dict(target_update_interval=10, target_entropy=0.4, alpha=0.12, learning_rate=2.5e-4,
                      alpha_lr=1e-4, tau=0.05, tau_pi=0.005, actor_hidden_sizes=(256, 256), num_tau_samples=25,

@@ -175,8 +175,9 @@ def test_presets_build_on_their_envs():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_discrete_iqnsac_learns_cartpole(seed):
-    # C = 10, the preset's (see dsac.iqnsac.DISCRETE_PRESETS): at C = 20 seed 2 stays below 400 within 50k
-    # steps with either discrete_target, as the thesis's Fig. 4.4 has Discrete IQNSAC drop at C = 20
+    # C = 10, the preset's (see dsac.iqnsac.DISCRETE_PRESETS): at C = 20 one of seeds 0-2 stays below 400
+    # within 50k steps with either discrete_target (seed 2 with "mixture", seed 1 with "sample"), as the
+    # thesis's Fig. 4.4 has Discrete IQNSAC drop at C = 20
     agent = DiscreteIQNSAC("cartpole", seed=seed, target_update_interval=10)
     mean, steps = last20_reaches(agent, 400, 50_000)
     print(f"DiscreteIQNSAC cartpole seed {seed}: last-20 mean {mean:.1f} at step {steps}")
