@@ -9,8 +9,13 @@ written by scripts/experiment.py; `spec.json` and `config.json` are used when pr
 - `curves_<env>.png`: the thesis's method (Sec. 4.3). Each run's episode returns are expanded to one
   value per env step (every step of an episode gets that episode's return), a trailing moving average
   over `--window` steps (5000 in the thesis) is applied, and the mean over runs with a 95% confidence
-  interval (Student t over runs) is drawn, one curve per algorithm (and override tag). The curves end at
-  the shortest run's last finished episode, so every point averages all runs.
+  interval is drawn, one curve per algorithm (and override tag). The curves end at the shortest run's
+  last finished episode, so every point averages all runs. The thesis does not say how its intervals
+  were computed. `--ci bootstrap` (default) is the percentile bootstrap of the mean over runs, as
+  seaborn's `lineplot` draws it: it stays inside the runs' range (a t interval over 5 CartPole runs
+  reaches 650 where no return can pass 500), but it is narrower than the t interval for few runs.
+  `--ci t` is the Student-t interval. Legends name the agent class (`config.json`'s `agent`, e.g.
+  DiscreteQRSAC for `qrsac` on a discrete env).
 - `aggregates.png` and `summary.md`: final performance in the style of rliable (Agarwal et al., 2021).
   A run's final score is its mean per-step return over the last `--final-window` steps (default: the
   moving-average window) before that common end. Per env: the interquartile mean (IQM) of each
@@ -152,6 +157,24 @@ def final_score(per_step, end: int, window: int) -> float:
     """Mean per-step return over the `window` steps before `end` (the last moving-average point at `end`)."""
     per_step = np.asarray(per_step, dtype=np.float64)[:end]
     return float(per_step[max(0, len(per_step) - window):].mean())
+
+
+def bootstrap_mean_ci(curves, confidence: float = 0.95, reps: int = 2000,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over runs (axis 0) and its percentile-bootstrap confidence interval: `reps` resamples of the
+    n runs with replacement (the same resample at every x, so a band is one of whole curves), the
+    (1 -+ c) / 2 quantiles of the resampled means. The interval lies inside [min, max] of the runs."""
+    curves = np.asarray(curves, dtype=np.float64)  # (n, T)
+    n = curves.shape[0]
+    mean = curves.mean(axis=0)
+    if n < 2:
+        return mean, mean.copy(), mean.copy()
+    idx = np.random.default_rng(seed).integers(0, n, size=(reps, n))  # (reps, n)
+    means = np.empty((reps, curves.shape[1]))  # (reps, T)
+    for start in range(0, reps, 250):  # (250, n, T) at a time: bounded memory for long curves
+        means[start:start + 250] = curves[idx[start:start + 250]].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2], axis=0)
+    return mean, lo, hi
 
 
 def counterpart(algo: str, agent_class: str | None = None) -> str | None:
@@ -309,7 +332,8 @@ def curve_panels(data: EnvData, panel_by: str) -> dict[str, list[str]]:
     return panels
 
 
-def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_by: str, title: str) -> Path:
+def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_by: str, title: str,
+                ci: str = "bootstrap", reps: int = 2000) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -326,13 +350,18 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, (name, members) in zip(axes.flat, panels.items()):
         for i, variant in enumerate(members):
-            mean, lo, hi = mean_ci(data.curves[variant], confidence)
+            if ci == "t":
+                mean, lo, hi = mean_ci(data.curves[variant], confidence)
+            else:
+                mean, lo, hi = bootstrap_mean_ci(data.curves[variant], confidence, reps)
             run = data.runs[variant][0]
+            name_of_algo = run.agent or run.algo
             if panel_by == "tag":  # an algorithm keeps its colour in every panel
-                color, label = colors[algos.index(run.algo) % len(colors)], run.algo
+                color, label = colors[algos.index(run.algo) % len(colors)], name_of_algo
             else:
                 color = colors[i % len(colors)]
-                label = variant if panel_by != "algo" else (run.tag or variant)
+                label = (f"{name_of_algo} [{run.tag}]" if run.tag else name_of_algo) if panel_by != "algo" \
+                    else (run.tag or name_of_algo)
             ax.plot(data.x, mean, color=color, lw=1.6, label=f"{label} (n={len(data.curves[variant])})")
             ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_xlabel("env steps")
@@ -343,7 +372,8 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     for row in axes:
         row[0].set_ylabel(f"episode return ({window}-step moving average)")
     counts = [len(c) for c in data.curves.values()]
-    fig.suptitle(f"{title}{data.env}: mean and {confidence:.0%} CI over "
+    interval = "Student t" if ci == "t" else "bootstrap"
+    fig.suptitle(f"{title}{data.env}: mean and {confidence:.0%} CI ({interval}) over "
                  f"n = {_n_label(counts)} runs per curve")
     fig.tight_layout()
     path = out / f"curves_{data.env.replace('/', '_')}.png"
@@ -433,17 +463,24 @@ def markdown(rows: list[dict], envs: list[EnvData], args, name: str) -> str:
              f"probability of improvement P(X > Y) with {args.confidence:.0%} stratified-bootstrap "
              f"percentile CIs ({args.reps} replicates).", ""]
     means = {d.env: d.finals for d in envs}
+    agents: dict[str, set] = {}  # variant -> agent classes (a variant may be a different class per env)
+    for d in envs:
+        for v, vruns in d.runs.items():
+            agents.setdefault(v, set()).update(r.agent or r.algo for r in vruns)
     for row in rows:
         lines.append(f"## {row['env']}" + (f" (first {row['end']} steps)" if row["end"] else
                                            " (scores min-max normalised per env over all its runs)"))
-        lines += ["", "| variant | runs | IQM [95% CI] | mean ± sd |", "|---|---|---|---|"]
+        lines += ["", "| variant | agent | runs | IQM [95% CI] | mean ± sd |", "|---|---|---|---|---|"]
         for v, n, p, lo, hi in row["iqm"]:
+            env_data = next((d for d in envs if d.env == row["env"]), None)
+            agent = (env_data.runs[v][0].agent or env_data.runs[v][0].algo) if env_data else \
+                " / ".join(sorted(agents.get(v, ())))
             finals = means.get(row["env"], {}).get(v)
             if finals is None:
                 ms = "-"
             else:
                 ms = f"{finals.mean():.4g} ± {finals.std(ddof=1) if len(finals) > 1 else 0:.3g}"
-            lines.append(f"| {v} | {n} | {p:.4g} [{lo:.4g}, {hi:.4g}] | {ms} |")
+            lines.append(f"| {v} | {agent} | {n} | {p:.4g} [{lo:.4g}, {hi:.4g}] | {ms} |")
         if row["poi"]:
             lines += ["", "| comparison | runs | P(X > Y) [95% CI] |", "|---|---|---|"]
             for x, y, nx, ny, p, lo, hi in row["poi"]:
@@ -464,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps of the final score (default --window)")
     p.add_argument("--confidence", type=float, default=0.95)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    p.add_argument("--ci", choices=("bootstrap", "t"), default="bootstrap",
+                   help="interval of the curves: percentile bootstrap of the mean (default) or Student t")
     p.add_argument("--points", type=int, default=1000, help="points per plotted curve")
     p.add_argument("--panel-by", choices=("none", "algo", "tag"), default="none",
                    help="algo: a panel per algorithm, a curve per override tag; tag: a panel per override tag "
@@ -471,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envs", nargs="+", help="only these envs (run-dir names)")
     p.add_argument("--algos", nargs="+", help="only these algorithms")
     p.add_argument("--compare", action="append", default=[], metavar="X:Y",
-                   help="extra P(X > Y) comparison of two variants (as labelled in the legend); repeatable")
+                   help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); repeatable")
     p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
     return p
 
@@ -496,7 +535,9 @@ def main(argv=None) -> int:
         data = analyse_env(env, [r for r in runs if r.env == env], args.window,
                            args.final_window or args.window, args.points)
         envs.append(data)
-        print(f"wrote {plot_curves(data, out, args.window, args.confidence, args.panel_by, title)}")
+        figure = plot_curves(data, out, args.window, args.confidence, args.panel_by, title,
+                             args.ci, args.reps)
+        print(f"wrote {figure}")
     rows = aggregate(envs, args.reps, args.confidence, extra)
     print(f"wrote {plot_aggregates(rows, out, args.confidence, title)}")
     (out / "summary.md").write_text(markdown(rows, envs, args, root.resolve().name))

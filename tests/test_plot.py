@@ -49,6 +49,33 @@ def test_mean_ci_student_t():
     np.testing.assert_array_equal(hi, mean)
 
 
+def test_bootstrap_mean_ci_stays_in_the_runs_range_and_matches_t_for_many_runs():
+    # all runs equal: no interval
+    mean, lo, hi = plot.bootstrap_mean_ci([[3.0, 4.0]] * 4)
+    np.testing.assert_array_equal(lo, mean)
+    np.testing.assert_array_equal(hi, mean)
+    # 5 runs, 4 at the cap 500 and one at 10 (a CartPole seed that diverged): t reaches far past 500,
+    # the bootstrap interval ends at 500 (a resample of the means cannot leave [min, max])
+    runs = [[500.0], [500.0], [500.0], [500.0], [10.0]]
+    _, _, t_hi = plot.mean_ci(runs)
+    mean, lo, hi = plot.bootstrap_mean_ci(runs, reps=4000)
+    assert t_hi[0] > 600 and hi[0] == 500.0 and lo[0] >= 10.0
+    assert mean[0] == pytest.approx(402.0)
+    # P(resample without the 10) = (4/5)^5 = 0.328 > 2.5%: the upper end is 500; the lower one is the
+    # 2.5% quantile of 500 - 490 k / 5, k ~ Binomial(5, 1/5): P(k >= 3) = 0.058, P(k >= 4) = 0.0067,
+    # so it is the mean with k = 3 ones: 500 - 294 = 206
+    assert lo[0] == pytest.approx(206.0)
+    # many runs: the percentile bootstrap and the t interval agree (both ~ 1.96 sd / sqrt(n))
+    x = np.random.default_rng(3).normal(size=(400, 3)) * [1.0, 5.0, 0.1]
+    _, t_lo, t_hi = plot.mean_ci(x)
+    _, b_lo, b_hi = plot.bootstrap_mean_ci(x, reps=4000)
+    np.testing.assert_allclose(b_hi - b_lo, t_hi - t_lo, rtol=0.1)
+    # one run: no interval; same seed, same interval
+    mean, lo, hi = plot.bootstrap_mean_ci([[5.0, 6.0]])
+    np.testing.assert_array_equal(lo, mean)
+    np.testing.assert_array_equal(plot.bootstrap_mean_ci(x, seed=1)[1], plot.bootstrap_mean_ci(x, seed=1)[1])
+
+
 def test_iqm():
     assert plot.iqm(np.arange(1, 9)) == 4.5             # drop 2 from each end: mean(3, 4, 5, 6)
     assert plot.iqm(np.arange(1, 11)) == 5.5            # n=10: drop floor(2.5) = 2: mean(3..8)
@@ -128,7 +155,8 @@ def test_plot_cli_on_a_fake_experiment(tmp_path):
         assert (out / name).stat().st_size > 0, name
     summary = (out / "summary.md").read_text()
     assert "## cartpole (first 300 steps)" in summary          # common end: the shorter dqn runs
-    assert "| dqn | 4 | 10 [10, 10] |" in summary
+    assert "| dqn | DQN | 4 | 10 [10, 10] |" in summary
+    assert "| qrsac [tau=0.01] | QRSAC | 4 |" in summary       # the agent class from config.json
     assert "| qrdqn > dqn | 4 vs 4 | 1.000 [1.000, 1.000] |" in summary
     assert "| iqn > dqn | 4 vs 4 | 0.500 [0.500, 0.500] |" in summary
     assert "| qrsac [tau=0.01] > sac [tau=0.01] | 4 vs 4 | 1.000" in summary
@@ -138,7 +166,7 @@ def test_plot_cli_on_a_fake_experiment(tmp_path):
     qrdqn = sorted(float(r["final_score"]) for r in rows if r["algo"] == "qrdqn")
     assert qrdqn == [20.0, 21.0, 22.0, 23.0]
     # --panel-by algo draws one panel per algorithm
-    assert plot.main([str(root), "--window", "50", "--reps", "50", "--panel-by", "algo", "--envs", "pendulum",
+    assert plot.main([str(root), "--window", "50", "--reps", "50", "--panel-by", "algo", "--envs", "pendulum", "--ci", "t",
                       "--out", str(tmp_path / "p2")]) == 0
     assert (tmp_path / "p2" / "curves_pendulum.png").exists()
 
