@@ -51,7 +51,9 @@ Choices where the thesis is silent or ambiguous (each a config field or document
   action, warm-up, order of the updates, no critic weight gradients in the actor step, batched critics,
   `terminated` only) are those of dsac.qrsac.
 - `precision="bf16"` runs the network passes of the updates under bf16 autocast with fp32 master
-  weights and fp32 losses (quantile losses, sorting, log-probabilities); fp32 is the default.
+  weights and fp32 losses (quantile losses, sorting, log-probabilities); fp32 is the default. Learning in
+  bf16 is not verified: the same autocast tried in dsac.iqn (not kept) ended CartPole seed 0 at a last-20
+  mean of 157 after 50k steps (78 with the output layer in fp32; seed 1: 106), against 424 and 379 in fp32.
 
 All randomness of training (warm-up actions, policy noise, taus, sampled a'', replay sampling) comes from
 the agent's own generators, which `state_dict` saves, so a saved agent continues bit-identically.

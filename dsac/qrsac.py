@@ -57,7 +57,8 @@ Choices where the thesis is silent or ambiguous (each a config field or document
   the critics are one ensemble evaluated in a single batched pass (stacked weights, torch.baddbmm).
 - A time-limit truncation bootstraps: d is gymnasium's `terminated`, never `truncated`.
 - `precision="bf16"` runs the network passes of the updates under bf16 autocast with fp32 master
-  weights and fp32 losses (quantile losses, sorting, log-probabilities); fp32 is the default.
+  weights and fp32 losses (quantile losses, sorting, log-probabilities); fp32 is the default. Learning in
+  bf16 is not verified here (see dsac.iqnsac for a case where it failed).
 
 All randomness of training (warm-up actions, policy noise, sampled a'', replay sampling) comes from the
 agent's own generators, which `state_dict` saves, so a saved agent continues bit-identically.
