@@ -373,7 +373,8 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
         row[0].set_ylabel(f"episode return ({window}-step moving average)")
     counts = [len(c) for c in data.curves.values()]
     interval = "Student t" if ci == "t" else "bootstrap"
-    fig.suptitle(f"{title}{data.env}: mean and {confidence:.0%} CI ({interval}) over "
+    separator = ": " if ncols > 1 else "\n"  # one panel is too narrow for the title on one line
+    fig.suptitle(f"{title}{data.env}{separator}mean and {confidence:.0%} CI ({interval}) over "
                  f"n = {_n_label(counts)} runs per curve")
     fig.tight_layout()
     path = out / f"curves_{data.env.replace('/', '_')}.png"
