@@ -213,3 +213,47 @@ def test_submitit_local_launcher(tmp_path):
     ref_cmd[ref_cmd.index("--seeds") + 1] = "1"
     subprocess.run(ref_cmd, check=True, timeout=300, cwd=ROOT)
     assert episodes(run_dir) == episodes(tmp_path / "ref" / "cartpole" / "dqn" / "seed0")
+
+
+def _specs(groups, name, results):
+    return [(r.run_dir, json.dumps(r.identity(), sort_keys=True), r.total_steps, r.checkpoint_every)
+            for r in experiment.build_runs(groups, name, results)]
+
+
+def _cli_groups(argv):
+    args = experiment.build_parser().parse_args(argv)
+    return experiment.groups_from({}, dict(
+        algos=args.algos, envs=args.envs, seeds=args.seeds, total_steps=args.total_steps,
+        checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
+        overrides={k: experiment.parse_value(v) for k, v in args.set} or None,
+        grid={k: experiment.parse_grid_values(v) for k, v in args.grid} or None))
+
+
+def test_experiment_files_are_the_documented_runs(tmp_path):
+    """experiments/*.toml write the same run dirs with the same configs as the commands of
+    docs/results.md, so either resumes the other's runs; Fig. 4.7's grids are the LOWER_CAPACITY presets."""
+    common = ["--seeds", "5", "--total-steps", "50000", "--checkpoint-every", "5000"]
+    data = experiment.load_grid_file(ROOT / "experiments" / "stability.toml")
+    from_file = _specs(experiment.groups_from(data, {}), data["name"], tmp_path)
+    from_cli = []
+    for argv in (["--algos", "dqn", "qrdqn", "--grid", "target_update_interval=1,20,50,100"],
+                 ["--algos", "iqn", "--grid", "target_update_interval=1,20,50,100", "--set", "double_q=false"],
+                 ["--algos", "discrete_sac", "qrsac", "iqnsac", "--grid", "target_update_interval=1,2,10,20"]):
+        from_cli += _specs(_cli_groups([*argv, "--envs", "cartpole", *common]), "stability", tmp_path)
+    assert len(from_file) == 120 and sorted(from_file) == sorted(from_cli)
+
+    data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
+    runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
+    assert len(runs) == 5 * (6 + 6 + 1 + 1 + 3 + 3)
+    cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac", "--envs", "cruisecontrol",
+                                 *common]), "driving", tmp_path)
+    assert set(cruise) <= set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
+    import dsac.iqnsac
+    import dsac.qrsac
+
+    for module, algo in ((dsac.qrsac, "qrsac"), (dsac.iqnsac, "iqnsac")):
+        base = module.DISCRETE_PRESETS["lanekeeping-relative"]
+        lower = {k: list(v) if isinstance(v, tuple) else v for k, v in module.LOWER_CAPACITY.items()
+                 if base.get(k) != v}
+        tagged = [r for r in runs if r.algo == algo and r.env == "lanekeeping-relative" and r.tag]
+        assert len(tagged) == 5 and all(r.overrides == lower for r in tagged), (algo, lower)
