@@ -236,17 +236,18 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
     data = experiment.load_grid_file(ROOT / "experiments" / "stability.toml")
     from_file = _specs(experiment.groups_from(data, {}), data["name"], tmp_path)
     from_cli = []
-    for argv in (["--algos", "dqn", "qrdqn", "--grid", "target_update_interval=1,20,50,100"],
-                 ["--algos", "iqn", "--grid", "target_update_interval=1,20,50,100", "--set", "double_q=false"],
-                 ["--algos", "discrete_sac", "qrsac", "iqnsac", "--grid", "target_update_interval=1,2,10,20"]):
+    dqn_c, sac_c = "target_update_interval=1,20,50,100", "target_update_interval=1,2,10,20"
+    for argv in (["--algos", "dqn", "qrdqn", "--grid", dqn_c],
+                 ["--algos", "iqn", "--grid", dqn_c, "--set", "double_q=false"],
+                 ["--algos", "discrete_sac", "qrsac", "iqnsac", "--grid", sac_c]):
         from_cli += _specs(_cli_groups([*argv, "--envs", "cartpole", *common]), "stability", tmp_path)
     assert len(from_file) == 120 and sorted(from_file) == sorted(from_cli)
 
     data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
     runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
     assert len(runs) == 5 * (6 + 6 + 1 + 1 + 3 + 3)
-    cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac", "--envs", "cruisecontrol",
-                                 *common]), "driving", tmp_path)
+    cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac",
+                                 "--envs", "cruisecontrol", *common]), "driving", tmp_path)
     assert set(cruise) <= set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
     import dsac.iqnsac
     import dsac.qrsac
