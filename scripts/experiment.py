@@ -576,18 +576,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def cli_values(args: argparse.Namespace) -> dict:
+    """The grid keys given on the command line (None where not given), as `groups_from` takes them."""
+    return dict(algos=args.algos, envs=args.envs, seeds=args.seeds, total_steps=args.total_steps,
+                checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
+                overrides={k: parse_value(v) for k, v in args.set} or None,
+                grid={k: parse_grid_values(v) for k, v in args.grid} or None)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     file_data = load_grid_file(args.file) if args.file else {}
     name = args.name or file_data.get("name")
     if not name:
         raise SystemExit("experiment: give --name (or `name` in --file)")
-    cli = dict(algos=args.algos, envs=args.envs, seeds=args.seeds, total_steps=args.total_steps,
-               checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
-               overrides={k: parse_value(v) for k, v in args.set} or None,
-               grid={k: parse_grid_values(v) for k, v in args.grid} or None)
     try:
-        runs = build_runs(groups_from(file_data, cli), name, args.results)
+        runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
     if args.dry_run:

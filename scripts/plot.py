@@ -355,13 +355,13 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
             else:
                 mean, lo, hi = bootstrap_mean_ci(data.curves[variant], confidence, reps)
             run = data.runs[variant][0]
-            name_of_algo = run.agent or run.algo
+            agent = run.agent or run.algo
             if panel_by == "tag":  # an algorithm keeps its colour in every panel
-                color, label = colors[algos.index(run.algo) % len(colors)], name_of_algo
+                color, label = colors[algos.index(run.algo) % len(colors)], agent
+            elif panel_by == "algo":  # the panel names the algorithm, the curve its tag
+                color, label = colors[i % len(colors)], run.tag or agent
             else:
-                color = colors[i % len(colors)]
-                label = (f"{name_of_algo} [{run.tag}]" if run.tag else name_of_algo) if panel_by != "algo" \
-                    else (run.tag or name_of_algo)
+                color, label = colors[i % len(colors)], f"{agent} [{run.tag}]" if run.tag else agent
             ax.plot(data.x, mean, color=color, lw=1.6, label=f"{label} (n={len(data.curves[variant])})")
             ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_xlabel("env steps")
@@ -464,18 +464,14 @@ def markdown(rows: list[dict], envs: list[EnvData], args, name: str) -> str:
              f"probability of improvement P(X > Y) with {args.confidence:.0%} stratified-bootstrap "
              f"percentile CIs ({args.reps} replicates).", ""]
     means = {d.env: d.finals for d in envs}
-    agents: dict[str, set] = {}  # variant -> agent classes (a variant may be a different class per env)
-    for d in envs:
-        for v, vruns in d.runs.items():
-            agents.setdefault(v, set()).update(r.agent or r.algo for r in vruns)
     for row in rows:
         lines.append(f"## {row['env']}" + (f" (first {row['end']} steps)" if row["end"] else
                                            " (scores min-max normalised per env over all its runs)"))
         lines += ["", "| variant | agent | runs | IQM [95% CI] | mean ± sd |", "|---|---|---|---|---|"]
+        # one env's row, or every env for the 'all envs' row (a variant may be another class per env)
+        row_envs = [d for d in envs if d.env == row["env"]] or envs
         for v, n, p, lo, hi in row["iqm"]:
-            env_data = next((d for d in envs if d.env == row["env"]), None)
-            agent = (env_data.runs[v][0].agent or env_data.runs[v][0].algo) if env_data else \
-                " / ".join(sorted(agents.get(v, ())))
+            agent = " / ".join(sorted({r.agent or r.algo for d in row_envs for r in d.runs.get(v, ())}))
             finals = means.get(row["env"], {}).get(v)
             if finals is None:
                 ms = "-"

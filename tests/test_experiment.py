@@ -221,12 +221,7 @@ def _specs(groups, name, results):
 
 
 def _cli_groups(argv):
-    args = experiment.build_parser().parse_args(argv)
-    return experiment.groups_from({}, dict(
-        algos=args.algos, envs=args.envs, seeds=args.seeds, total_steps=args.total_steps,
-        checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
-        overrides={k: experiment.parse_value(v) for k, v in args.set} or None,
-        grid={k: experiment.parse_grid_values(v) for k, v in args.grid} or None))
+    return experiment.groups_from({}, experiment.cli_values(experiment.build_parser().parse_args(argv)))
 
 
 def test_experiment_files_are_the_documented_runs(tmp_path):
