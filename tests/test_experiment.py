@@ -253,3 +253,34 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
                  if base.get(k) != v}
         tagged = [r for r in runs if r.algo == algo and r.env == "lanekeeping-relative" and r.tag]
         assert len(tagged) == 5 and all(r.overrides == lower for r in tagged), (algo, lower)
+
+
+def test_tracked_results_are_finished_runs_of_the_experiment_files():
+    """Each run dir tracked under results/ (the data behind docs/results.md) is a finished run of an
+    experiments/*.toml spec: the same config, done.json for its steps, contiguous episodes up to its
+    end. An unfinished, stray or edited run dir would let the write-up rest on data no command remakes."""
+    listed = subprocess.run(["git", "ls-files", "--", "results"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    tracked = sorted({(ROOT / f).parent for f in listed.stdout.split() if f.endswith("/spec.json")})
+    assert tracked, "results/ tracks no run dir; docs/results.md refers to tracked runs"
+    specs = {}
+    for path in sorted((ROOT / "experiments").glob("*.toml")):
+        data = experiment.load_grid_file(path)
+        for spec in experiment.build_runs(experiment.groups_from(data, {}), data["name"], ROOT / "results"):
+            specs[Path(spec.run_dir)] = spec
+    for run_dir in tracked:
+        name = run_dir.relative_to(ROOT)
+        assert run_dir in specs, f"{name} is no run of experiments/*.toml"
+        spec, saved = specs[run_dir], json.loads((run_dir / "spec.json").read_text())
+        assert {k: saved[k] for k in ("algo", "env", "seed", "overrides")} == json.loads(
+            json.dumps(spec.identity())), name
+        done = json.loads((run_dir / "done.json").read_text())
+        assert done["total_steps"] >= spec.total_steps, name
+        config = json.loads((run_dir / "config.json").read_text())
+        assert config["seed"] == spec.seed and config["env"] == spec.env, name
+        with open(run_dir / "episodes.csv") as f:
+            rows = [(int(r["step"]), int(r["length"])) for r in csv.DictReader(f)]
+        ends = [0] + [step for step, _ in rows]
+        assert all(ends[i + 1] - ends[i] == length for i, (_, length) in enumerate(rows)), name
+        assert spec.total_steps - 1000 < ends[-1] <= spec.total_steps, name  # episodes last <= 1000 steps

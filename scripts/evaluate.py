@@ -1,0 +1,146 @@
+"""Roll out the final policies of an experiment and report how and where their episodes end.
+
+    python scripts/evaluate.py results/<experiment> [--envs lanekeeping] [--algos sac qrsac] [--episodes 5]
+
+A learning curve says how much return a run collects, not why an episode stops. This loads each run's
+`checkpoint.pt` (a finished run's final one) as the agent class named in `config.json`, plays
+`--episodes` episodes on env seeds `--seed`, `--seed` + 1, ... (10000 on, away from the small training
+seeds), greedy by default (`--stochastic` samples the policy as in training), and records for every episode its return, length,
+whether it was terminated or truncated, and the driving envs' `info` fields `cause` (why it ended:
+off_lane, lateral_accel, heading, collision with the barrier or the lead car; "truncated" at the time
+limit) and `distance` (metres along the route).
+
+Writes `<out>/evaluation.csv` (one row per episode) and prints a markdown table per variant: mean return,
+mean length, the end causes with their counts and the median distance where terminated episodes ended.
+Checkpoints are not tracked in git (results/ keeps only CSV and JSON), so this runs where the runs were
+trained. One torch thread by default (`--threads`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import sys
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+FIELDS = ("env", "algo", "tag", "seed", "episode", "env_seed", "return", "length", "terminated", "cause",
+          "distance", "run_dir")
+
+
+def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list[dict]:
+    """Run dirs below `root` that hold a checkpoint: {env, algo, tag, seed, agent, run_dir}."""
+    runs = []
+    for checkpoint in sorted(root.rglob("checkpoint.pt")):
+        run_dir = checkpoint.parent
+        try:
+            config = json.loads((run_dir / "config.json").read_text())
+        except FileNotFoundError:
+            print(f"evaluate: skipping {run_dir}: no config.json", file=sys.stderr)
+            continue
+        spec_path = run_dir / "spec.json"
+        spec = json.loads(spec_path.read_text()) if spec_path.exists() else {}
+        run = {"env": spec.get("env", config.get("env")), "algo": spec.get("algo", run_dir.parts[-2]),
+               "tag": spec.get("tag", ""), "seed": int(spec.get("seed", config.get("seed", 0))),
+               "agent": config["agent"], "run_dir": run_dir}
+        if (envs is None or run["env"] in envs) and (algos is None or run["algo"] in algos):
+            runs.append(run)
+    return runs
+
+
+def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
+    """One episode: return, length, terminated, and the last info's cause and distance (if any)."""
+    obs, info = env.reset(seed=env_seed)
+    total, length = 0.0, 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(agent.predict(obs, deterministic=deterministic))
+        total += float(reward)
+        length += 1
+        if terminated or truncated:
+            break
+    cause = info.get("cause") or ("truncated" if truncated and not terminated else "")
+    distance = info.get("distance")
+    return {"return": total, "length": length, "terminated": bool(terminated), "cause": cause,
+            "distance": "" if distance is None else float(distance)}
+
+
+def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) -> list[dict]:
+    import dsac
+
+    rows = []
+    for run in runs:
+        agent = getattr(dsac, run["agent"]).load(run["run_dir"] / "checkpoint.pt")
+        env = agent.env
+        for episode in range(episodes):
+            result = rollout(agent, env, seed + episode, deterministic)
+            rows.append({**{k: run[k] for k in ("env", "algo", "tag", "seed")}, "episode": episode,
+                         "env_seed": seed + episode, **result, "run_dir": str(run["run_dir"])})
+        print(f"evaluate: {run['run_dir']}: mean return "
+              f"{statistics.fmean(r['return'] for r in rows[-episodes:]):.1f}", file=sys.stderr)
+    return rows
+
+
+def summary(rows: list[dict]) -> str:
+    """Markdown: per (env, algo, tag) the mean return and length, end causes and median end distance."""
+    lines = ["| env | algo | runs x episodes | mean return | mean length | ends (cause: count) | "
+             "median end distance [m] |", "|---|---|---|---|---|---|---|"]
+    variants = sorted({(r["env"], r["algo"], r["tag"]) for r in rows})
+    for env, algo, tag in variants:
+        group = [r for r in rows if (r["env"], r["algo"], r["tag"]) == (env, algo, tag)]
+        causes = Counter(r["cause"] or "-" for r in group)
+        ends = [r["distance"] for r in group if r["terminated"] and r["distance"] != ""]
+        n_runs = len({r["run_dir"] for r in group})
+        lines.append(f"| {env} | {algo + (f' [{tag}]' if tag else '')} | {n_runs} x {len(group) // n_runs} | "
+                     f"{statistics.fmean(r['return'] for r in group):.1f} | "
+                     f"{statistics.fmean(r['length'] for r in group):.0f} | "
+                     f"{', '.join(f'{c}: {n}' for c, n in causes.most_common())} | "
+                     f"{f'{statistics.median(ends):.0f}' if ends else '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.strip().splitlines()[2:]))
+    p.add_argument("root", help="experiment folder (results/<experiment>) or one run dir")
+    p.add_argument("--envs", nargs="+", help="only these envs")
+    p.add_argument("--algos", nargs="+", help="only these algorithms")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per run (default 5)")
+    p.add_argument("--seed", type=int, default=10_000, help="env seed of the first episode (default 10000)")
+    p.add_argument("--stochastic", action="store_true", help="sample the policy instead of acting greedily")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--out", default=None, help="folder of evaluation.csv (default <root>/plots)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit(f"evaluate: --episodes must be at least 1, got {args.episodes}")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    root = Path(args.root)
+    runs = find_runs(root, args.envs, args.algos)
+    if not runs:
+        print(f"evaluate: no run dir with checkpoint.pt below {root}", file=sys.stderr)
+        return 1
+    rows = evaluate(runs, args.episodes, args.seed, deterministic=not args.stochastic)
+    out = Path(args.out) if args.out else root / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "evaluation.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    print(summary(rows), end="")
+    print(f"wrote {out / 'evaluation.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
