@@ -5,10 +5,10 @@
 A learning curve says how much return a run collects, not why an episode stops. This loads each run's
 `checkpoint.pt` (a finished run's final one) as the agent class named in `config.json`, plays
 `--episodes` episodes on env seeds `--seed`, `--seed` + 1, ... (10000 on, away from the small training
-seeds), greedy by default (`--stochastic` samples the policy as in training), and records for every episode its return, length,
-whether it was terminated or truncated, and the driving envs' `info` fields `cause` (why it ended:
-off_lane, lateral_accel, heading, collision with the barrier or the lead car; "truncated" at the time
-limit) and `distance` (metres along the route).
+seeds), greedy by default (`--stochastic` samples the policy as in training), and records for every
+episode its return, length, whether it was terminated or truncated, and the driving envs' `info` fields
+`cause` (why it ended: off_lane, lateral_accel, heading, collision with the barrier or the lead car;
+"truncated" at the time limit) and `distance` (metres along the route).
 
 Writes `<out>/evaluation.csv` (one row per episode) and prints a markdown table per variant: mean return,
 mean length, the end causes with their counts and the median distance where terminated episodes ended.
