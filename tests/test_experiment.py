@@ -279,6 +279,7 @@ def test_tracked_results_are_finished_runs_of_the_experiment_files():
         assert done["total_steps"] >= spec.total_steps, name
         config = json.loads((run_dir / "config.json").read_text())
         assert config["seed"] == spec.seed and config["env"] == spec.env, name
+        assert all(config[key] == value for key, value in spec.overrides.items()), name
         with open(run_dir / "episodes.csv") as f:
             rows = [(int(r["step"]), int(r["length"])) for r in csv.DictReader(f)]
         ends = [0] + [step for step, _ in rows]
