@@ -135,8 +135,8 @@ class SACConfig:
 # Pendulum-v1 SB3's usual SAC settings (rl-zoo: lr 1e-3 everywhere, 256-256 nets, SB3's SAC defaults).
 # Explicit overrides win over a preset.
 PRESETS: dict[str, dict] = {
-    "lanekeeping": dict(target_update_interval=1),
-    "combined": dict(target_update_interval=5),
+    "lanekeeping": dict(target_update_interval=1, target_entropy=-1.0),
+    "combined": dict(target_update_interval=5, target_entropy=-1.0),  # H = -1, not -dim(A) = -2
     "pendulum": dict(
         learning_rate=1e-3, alpha_lr=1e-3, buffer_size=1_000_000, learning_starts=100, batch_size=256,
         target_update_interval=1, tau=0.005, tau_pi=1.0, alpha=1.0, target_entropy=-1.0 + math.log(2.0),

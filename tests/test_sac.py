@@ -170,6 +170,8 @@ def test_default_target_entropy_and_presets():
     assert (cfg.target_update_interval, cfg.tau, cfg.tau_pi, cfg.alpha, cfg.critic_hidden_sizes) == (
         1, 0.005, 0.005, 1.0, (256, 256, 256))
     assert sac.PRESETS["combined"]["target_update_interval"] == 5
+    for alias in ("lanekeeping", "combined"):  # Tables A.21 and A.24: H = -1 for both action dims
+        assert SAC(alias, **TINY).target_entropy == -1.0, alias
     cfg = SAC("pendulum").config
     assert (cfg.learning_rate, cfg.learning_starts, cfg.tau_pi, cfg.critic_hidden_sizes) == (1e-3, 100, 1.0,
                                                                                             (256, 256))
