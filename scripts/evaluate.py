@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import statistics
 import sys
 from collections import Counter
@@ -28,45 +27,30 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+import plot  # noqa: E402
 
 FIELDS = ("env", "algo", "tag", "seed", "episode", "env_seed", "return", "length", "terminated", "cause",
           "distance", "run_dir")
 
 
-def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list[dict]:
-    """Run dirs below `root` that hold a checkpoint: {env, algo, tag, seed, agent, run_dir}."""
-    runs = []
-    for checkpoint in sorted(root.rglob("checkpoint.pt")):
-        run_dir = checkpoint.parent
-        try:
-            config = json.loads((run_dir / "config.json").read_text())
-        except FileNotFoundError:
-            print(f"evaluate: skipping {run_dir}: no config.json", file=sys.stderr)
-            continue
-        spec_path = run_dir / "spec.json"
-        spec = json.loads(spec_path.read_text()) if spec_path.exists() else {}
-        run = {"env": spec.get("env", config.get("env")), "algo": spec.get("algo", run_dir.parts[-2]),
-               "tag": spec.get("tag", ""), "seed": int(spec.get("seed", config.get("seed", 0))),
-               "agent": config["agent"], "run_dir": run_dir}
-        if (envs is None or run["env"] in envs) and (algos is None or run["algo"] in algos):
-            runs.append(run)
-    return runs
+def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list:
+    """The runs of `plot.load_runs` (same run-dir layout and metadata) that hold a checkpoint."""
+    return [run for run in plot.load_runs(root) if (run.run_dir / "checkpoint.pt").exists() and run.agent
+            and (envs is None or run.env in envs) and (algos is None or run.algo in algos)]
 
 
 def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
-    """One episode: return, length, terminated, and the last info's cause and distance (if any)."""
-    obs, info = env.reset(seed=env_seed)
-    total, length = 0.0, 0
-    while True:
-        obs, reward, terminated, truncated, info = env.step(agent.predict(obs, deterministic=deterministic))
-        total += float(reward)
-        length += 1
-        if terminated or truncated:
-            break
-    cause = info.get("cause") or ("truncated" if truncated and not terminated else "")
+    """One episode (`envs.controllers.run_episode`): return, length, terminated, the last info's cause
+    and distance (if any)."""
+    from envs.controllers import run_episode
+
+    out = run_episode(env, lambda obs: agent.predict(obs, deterministic=deterministic), seed=env_seed)
+    info = out["info"]
+    cause = info.get("cause") or ("truncated" if out["truncated"] and not out["terminated"] else "")
     distance = info.get("distance")
-    return {"return": total, "length": length, "terminated": bool(terminated), "cause": cause,
-            "distance": "" if distance is None else float(distance)}
+    return {"return": float(out["return"]), "length": out["length"], "terminated": bool(out["terminated"]),
+            "cause": cause, "distance": "" if distance is None else float(distance)}
 
 
 def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) -> list[dict]:
@@ -74,13 +58,12 @@ def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) ->
 
     rows = []
     for run in runs:
-        agent = getattr(dsac, run["agent"]).load(run["run_dir"] / "checkpoint.pt")
-        env = agent.env
+        agent = getattr(dsac, run.agent).load(run.run_dir / "checkpoint.pt")
         for episode in range(episodes):
-            result = rollout(agent, env, seed + episode, deterministic)
-            rows.append({**{k: run[k] for k in ("env", "algo", "tag", "seed")}, "episode": episode,
-                         "env_seed": seed + episode, **result, "run_dir": str(run["run_dir"])})
-        print(f"evaluate: {run['run_dir']}: mean return "
+            result = rollout(agent, agent.env, seed + episode, deterministic)
+            rows.append({"env": run.env, "algo": run.algo, "tag": run.tag, "seed": run.seed,
+                         "episode": episode, "env_seed": seed + episode, **result, "run_dir": str(run.run_dir)})
+        print(f"evaluate: {run.run_dir}: mean return "
               f"{statistics.fmean(r['return'] for r in rows[-episodes:]):.1f}", file=sys.stderr)
     return rows
 
