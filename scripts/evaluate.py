@@ -62,7 +62,8 @@ def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) ->
         for episode in range(episodes):
             result = rollout(agent, agent.env, seed + episode, deterministic)
             rows.append({"env": run.env, "algo": run.algo, "tag": run.tag, "seed": run.seed,
-                         "episode": episode, "env_seed": seed + episode, **result, "run_dir": str(run.run_dir)})
+                         "episode": episode, "env_seed": seed + episode, **result,
+                         "run_dir": str(run.run_dir)})
         print(f"evaluate: {run.run_dir}: mean return "
               f"{statistics.fmean(r['return'] for r in rows[-episodes:]):.1f}", file=sys.stderr)
     return rows
