@@ -35,7 +35,8 @@ FIELDS = ("env", "algo", "tag", "seed", "episode", "env_seed", "return", "length
 
 
 def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list:
-    """The runs of `plot.load_runs` (same run-dir layout and metadata) that hold a checkpoint."""
+    """The runs of `plot.load_runs` (same run-dir layout and metadata, finished runs only) that hold a
+    checkpoint."""
     return [run for run in plot.load_runs(root) if (run.run_dir / "checkpoint.pt").exists() and run.agent
             and (envs is None or run.env in envs) and (algos is None or run.algo in algos)]
 
@@ -70,9 +71,10 @@ def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) ->
 
 
 def summary(rows: list[dict]) -> str:
-    """Markdown: per (env, algo, tag) the mean return and length, end causes and median end distance."""
+    """Markdown: per (env, algo, tag) the mean return and length, end causes and the median distance at
+    which terminated episodes ended (time-limit truncations left out; '-' when none terminated)."""
     lines = ["| env | algo | runs x episodes | mean return | mean length | ends (cause: count) | "
-             "median end distance [m] |", "|---|---|---|---|---|---|---|"]
+             "median end of terminated episodes [m] |", "|---|---|---|---|---|---|---|"]
     variants = sorted({(r["env"], r["algo"], r["tag"]) for r in rows})
     for env, algo, tag in variants:
         group = [r for r in rows if (r["env"], r["algo"], r["tag"]) == (env, algo, tag)]

@@ -3,8 +3,8 @@
     python scripts/plot.py results/<experiment> [--window 5000] [--out results/<experiment>/plots]
 
 Reads every run directory below the experiment folder (`<env>/<algo>[/<override-tag>]/seed<k>/`, as
-written by scripts/experiment.py; `spec.json` and `config.json` are used when present) and writes to
-`--out`:
+written by scripts/experiment.py; `spec.json` and `config.json` are used when present; an experiment
+run without `done.json` is skipped unless `--include-unfinished`) and writes to `--out`:
 
 - `curves_<env>.png`: the thesis's method (Sec. 4.3). Each run's episode returns are expanded to one
   value per env step (every step of an episode gets that episode's return), a trailing moving average
@@ -218,8 +218,20 @@ def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return steps, rets
 
 
-def load_runs(root: str | Path) -> list[Run]:
-    """Every run dir (a folder with episodes.csv) below `root`: env / algo / [tag /] seed<k>."""
+def is_unfinished(run_dir: Path, spec: dict) -> bool:
+    """A run of scripts/experiment.py (it has spec.json) without a done.json covering its total_steps."""
+    if not spec:
+        return False  # a run dir of an agent's CLI: nothing says how long it was meant to run
+    done = _read_json(run_dir / "done.json") or {}
+    return int(done.get("total_steps", -1)) < int(spec.get("total_steps", 0))
+
+
+def load_runs(root: str | Path, include_unfinished: bool = False) -> list[Run]:
+    """Every run dir (a folder with episodes.csv) below `root`: env / algo / [tag /] seed<k>.
+
+    An experiment run that is still training (or was stopped) is skipped with a note unless
+    `include_unfinished`: the curves and final scores end at the shortest run, so one fresh run would
+    silently cut every run of its env to its first few thousand steps."""
     root = Path(root)
     runs = []
     for path in sorted(root.rglob("episodes.csv")):
@@ -227,6 +239,10 @@ def load_runs(root: str | Path) -> list[Run]:
         parts = run_dir.relative_to(root).parts
         spec = _read_json(run_dir / "spec.json") or {}
         config = _read_json(run_dir / "config.json") or {}
+        if not include_unfinished and is_unfinished(run_dir, spec):
+            print(f"plot: skipping {run_dir}: unfinished (no done.json; --include-unfinished plots it)",
+                  file=sys.stderr)
+            continue
         if spec:
             env, algo, tag, seed = spec["env"], spec["algo"], spec.get("tag", ""), int(spec["seed"])
         elif len(parts) >= 3 and parts[-1].startswith("seed"):
@@ -509,6 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="append", default=[], metavar="X:Y",
                    help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); repeatable")
     p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
+    p.add_argument("--include-unfinished", action="store_true",
+                   help="also plot experiment runs without done.json (the curves then end at the shortest)")
     return p
 
 
@@ -517,7 +535,7 @@ def main(argv=None) -> int:
     root = Path(args.root)
     out = Path(args.out) if args.out else root / "plots"
     out.mkdir(parents=True, exist_ok=True)
-    runs = load_runs(root)
+    runs = load_runs(root, include_unfinished=args.include_unfinished)
     if args.envs:
         runs = [r for r in runs if r.env in args.envs or r.env.replace("/", "_") in args.envs]
     if args.algos:

@@ -23,8 +23,9 @@ def test_evaluate_replays_the_checkpoints_greedy_policy_and_reports_where_it_end
         agent = DQN("lanekeeping-relative", seed=seed, buffer_size=500, learning_starts=100, batch_size=16,
                     hidden_sizes=(16,), exploration_steps=200)
         agent.learn(300, run_dir=run_dir)
-        spec = {"env": "lanekeeping-relative", "algo": "dqn", "tag": "", "seed": seed}
+        spec = {"env": "lanekeeping-relative", "algo": "dqn", "tag": "", "seed": seed, "total_steps": 300}
         (run_dir / "spec.json").write_text(json.dumps(spec))
+        (run_dir / "done.json").write_text(json.dumps({"total_steps": 300}))
     (root / "stray").mkdir()  # no checkpoint: not a run
 
     assert evaluate.main([str(root), "--episodes", "2", "--seed", "500"]) == 0

@@ -205,3 +205,28 @@ def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
     assert list(plot.curve_panels(data, "none")) == [""]
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--panel-by", "tag"]) == 0
     assert (root / "plots" / "curves_cartpole.png").stat().st_size > 0
+
+
+def test_unfinished_experiment_runs_are_skipped_unless_asked_for(tmp_path, capsys):
+    root = tmp_path / "exp"
+    for seed in range(3):
+        run_dir = _fake_run(root, "cartpole", "dqn", seed, [(10, 10.0)] * (30 if seed < 2 else 3))
+        (run_dir / "spec.json").write_text(json.dumps({"env": "cartpole", "algo": "dqn", "tag": "",
+                                                       "seed": seed, "total_steps": 300}))
+        if seed < 2:
+            (run_dir / "done.json").write_text(json.dumps({"total_steps": 300}))
+    _fake_run(root, "cartpole", "qrdqn", 0, [(10, 20.0)] * 3)  # no spec.json: an agent CLI's run, kept
+
+    assert sorted((r.algo, r.seed) for r in plot.load_runs(root)) == [("dqn", 0), ("dqn", 1), ("qrdqn", 0)]
+    assert "dqn/seed2: unfinished" in capsys.readouterr().err
+    assert len(plot.load_runs(root, include_unfinished=True)) == 4
+    # a done.json short of the spec's total_steps (a longer re-launch) is unfinished too
+    (root / "cartpole" / "dqn" / "seed1" / "done.json").write_text(json.dumps({"total_steps": 200}))
+    assert sorted((r.algo, r.seed) for r in plot.load_runs(root)) == [("dqn", 0), ("qrdqn", 0)]
+
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn"]) == 0
+    rows = list(csv.DictReader(open(root / "plots" / "final_scores.csv")))
+    assert [(r["seed"], r["steps_used"]) for r in rows] == [("0", "300")]
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn", "--include-unfinished"]) == 0
+    rows = list(csv.DictReader(open(root / "plots" / "final_scores.csv")))
+    assert [(r["seed"], r["steps_used"]) for r in rows] == [("0", "30"), ("1", "30"), ("2", "30")]
