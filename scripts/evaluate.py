@@ -34,7 +34,7 @@ FIELDS = ("env", "algo", "tag", "seed", "episode", "env_seed", "return", "length
           "distance", "run_dir")
 
 
-def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list:
+def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list[plot.Run]:
     """The runs of `plot.load_runs` (same run-dir layout and metadata, finished runs only) that hold a
     checkpoint."""
     return [run for run in plot.load_runs(root) if (run.run_dir / "checkpoint.pt").exists() and run.agent
@@ -54,7 +54,7 @@ def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
             "cause": cause, "distance": "" if distance is None else float(distance)}
 
 
-def evaluate(runs: list[dict], episodes: int, seed: int, deterministic: bool) -> list[dict]:
+def evaluate(runs: list[plot.Run], episodes: int, seed: int, deterministic: bool) -> list[dict]:
     import dsac
 
     rows = []
