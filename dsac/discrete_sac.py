@@ -314,6 +314,9 @@ def make_config(agent_name: str, config_cls, presets: dict, alias: str | None, o
     for f in dataclasses.fields(config_cls):
         if f.name in values and isinstance(values[f.name], list):
             values[f.name] = tuple(values[f.name])  # JSON lists -> tuples
+        if f.name in values and "tuple[" in str(f.type) and not isinstance(values[f.name], tuple):
+            raise ValueError(f"{agent_name}: {f.name} must be a list of layer widths such as [256, 256], "
+                             f"got {values[f.name]!r}")
     return config_cls(**values)
 
 

@@ -7,6 +7,7 @@ An agent exported by `dsac` without an entry fails `test_every_agent_has_a_case`
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -105,6 +106,21 @@ def test_constructor_errors(name):
         cls(wrong_env, **tiny)
     with pytest.raises(ValueError, match="cartpole"):  # unknown env lists the aliases
         cls("no-such-env", **tiny)
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_layer_widths_given_as_a_number_are_refused(name):
+    """`critic_hidden_sizes=512` (an easy slip on the CLI or in a grid) is refused with the field's name,
+    not a TypeError from deep inside validation; a list is accepted as before."""
+    cls = getattr(dsac, name)
+    env, tiny, _, _ = CASES[name]
+    fields = [f.name for f in dataclasses.fields(getattr(dsac, f"{name}Config")) if f.name.endswith("hidden_sizes")]
+    assert fields, f"{name} has no *_hidden_sizes field"
+    for field in fields:
+        with pytest.raises(ValueError, match=rf"{name}: {field} must be a list of layer widths.*got 16"):
+            cls(env, **{**tiny, field: 16})
+    agent = cls(env, **{**tiny, fields[0]: [16, 16]})
+    assert getattr(agent.config, fields[0]) == (16, 16)
 
 
 @pytest.mark.parametrize("name", AGENTS)
