@@ -244,9 +244,14 @@ def write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def finished(run_dir: str | os.PathLike, total_steps: int) -> bool:
+    """The run dir holds a done.json for at least `total_steps` env steps (also used by scripts/plot.py)."""
+    done = read_json(Path(run_dir) / "done.json")
+    return bool(done) and int(done.get("total_steps", -1)) >= total_steps
+
+
 def is_done(spec: RunSpec) -> bool:
-    done = read_json(Path(spec.run_dir) / "done.json")
-    return bool(done) and int(done.get("total_steps", -1)) >= spec.total_steps
+    return finished(spec.run_dir, spec.total_steps)
 
 
 def last_step(run_dir: str | os.PathLike) -> int:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import re
 import sys
@@ -42,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from experiment import finished, read_json  # scripts/ is sys.path[0] when run as a script
 
 # distributional variant -> its non-distributional counterpart (a discrete QRSAC / IQNSAC compares with
 # discrete_sac: see `counterpart`)
@@ -222,8 +222,7 @@ def is_unfinished(run_dir: Path, spec: dict) -> bool:
     """A run of scripts/experiment.py (it has spec.json) without a done.json covering its total_steps."""
     if not spec:
         return False  # a run dir of an agent's CLI: nothing says how long it was meant to run
-    done = _read_json(run_dir / "done.json") or {}
-    return int(done.get("total_steps", -1)) < int(spec.get("total_steps", 0))
+    return not finished(run_dir, int(spec.get("total_steps", 0)))
 
 
 def load_runs(root: str | Path, include_unfinished: bool = False) -> list[Run]:
@@ -237,8 +236,8 @@ def load_runs(root: str | Path, include_unfinished: bool = False) -> list[Run]:
     for path in sorted(root.rglob("episodes.csv")):
         run_dir = path.parent
         parts = run_dir.relative_to(root).parts
-        spec = _read_json(run_dir / "spec.json") or {}
-        config = _read_json(run_dir / "config.json") or {}
+        spec = read_json(run_dir / "spec.json") or {}
+        config = read_json(run_dir / "config.json") or {}
         if not include_unfinished and is_unfinished(run_dir, spec):
             print(f"plot: skipping {run_dir}: unfinished (no done.json; --include-unfinished plots it)",
                   file=sys.stderr)
@@ -258,13 +257,6 @@ def load_runs(root: str | Path, include_unfinished: bool = False) -> list[Run]:
             continue
         runs.append(Run(env, algo, tag, seed, config.get("agent"), run_dir, steps, rets))
     return runs
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None
 
 
 def _natural_key(text: str) -> tuple:

@@ -114,7 +114,8 @@ def test_layer_widths_given_as_a_number_are_refused(name):
     not a TypeError from deep inside validation; a list is accepted as before."""
     cls = getattr(dsac, name)
     env, tiny, _, _ = CASES[name]
-    fields = [f.name for f in dataclasses.fields(getattr(dsac, f"{name}Config")) if f.name.endswith("hidden_sizes")]
+    config_cls = getattr(dsac, f"{name}Config")
+    fields = [f.name for f in dataclasses.fields(config_cls) if f.name.endswith("hidden_sizes")]
     assert fields, f"{name} has no *_hidden_sizes field"
     for field in fields:
         with pytest.raises(ValueError, match=rf"{name}: {field} must be a list of layer widths.*got 16"):
