@@ -514,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(e.g. each C), a curve per algorithm (as thesis Figs. 4.3, 4.4)")
     p.add_argument("--envs", nargs="+", help="only these envs (run-dir names)")
     p.add_argument("--algos", nargs="+", help="only these algorithms")
+    p.add_argument("--variants", nargs="+", metavar="VARIANT",
+                   help="only these variants, named as in summary.md: 'qrsac' is the preset alone, "
+                        "'qrsac [critic_hidden_sizes=512-512-512]' one override tag")
     p.add_argument("--compare", action="append", default=[], metavar="X:Y",
                    help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); repeatable")
     p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
@@ -535,8 +538,24 @@ def main(argv=None) -> int:
     if not runs:
         print(f"plot: no runs with finished episodes below {root}", file=sys.stderr)
         return 1
+    # a misspelt variant would otherwise drop a curve or a comparison without a word
+    present = sorted({r.variant for r in runs}, key=_variant_key)
+    unknown = [v for v in args.variants or [] if v not in present]
+    if args.variants:
+        runs = [r for r in runs if r.variant in args.variants]
+    extra = []
+    for c in args.compare:
+        x, sep, y = c.partition(":")
+        if not sep:
+            print(f"plot: --compare {c!r} is not X:Y", file=sys.stderr)
+            return 2
+        extra.append((x, y))
+        unknown += [v for v in (x, y) if v not in {r.variant for r in runs} and v not in unknown]
+    if unknown:
+        print(f"plot: no finished runs of variant(s) {unknown} after --envs / --algos / --variants; "
+              f"present: {present}", file=sys.stderr)
+        return 2
     title = (args.title if args.title is not None else root.resolve().name) + ": "
-    extra = [tuple(c.split(":", 1)) for c in args.compare]
     envs = []
     for env in sorted({r.env for r in runs}):
         data = analyse_env(env, [r for r in runs if r.env == env], args.window,

@@ -230,3 +230,61 @@ def test_unfinished_experiment_runs_are_skipped_unless_asked_for(tmp_path, capsy
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn", "--include-unfinished"]) == 0
     rows = list(csv.DictReader(open(root / "plots" / "final_scores.csv")))
     assert [(r["seed"], r["steps_used"]) for r in rows] == [("0", "30"), ("1", "30"), ("2", "30")]
+
+
+def test_variants_filter_and_unknown_variant_names_are_errors(tmp_path, capsys):
+    root = tmp_path / "exp"
+    for seed in range(2):
+        _fake_run(root, "cartpole", "dqn", seed, [(10, 10.0)] * 5)
+        _fake_run(root, "cartpole", "qrdqn", seed, [(10, 20.0)] * 5)
+        _fake_run(root, "cartpole", "qrdqn", seed, [(10, 30.0)] * 5, tag="lr=1e-3")
+    out = tmp_path / "p"
+    # the preset alone: the tagged qrdqn is neither drawn nor scored
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--out", str(out),
+                      "--variants", "dqn", "qrdqn"]) == 0
+    rows = list(csv.DictReader(open(out / "final_scores.csv")))
+    assert sorted((r["algo"], r["tag"]) for r in rows) == [("dqn", ""), ("dqn", ""), ("qrdqn", ""), ("qrdqn", "")]
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--out", str(out),
+                      "--variants", "qrdqn", "qrdqn [lr=1e-3]", "--compare", "qrdqn [lr=1e-3]:qrdqn"]) == 0
+    assert "| qrdqn [lr=1e-3] > qrdqn | 2 vs 2 | 1.000" in (out / "summary.md").read_text()
+    capsys.readouterr()
+    # a misspelt variant, a compared variant that --variants left out, and a --compare without ':'
+    assert plot.main([str(root), "--window", "10", "--out", str(out), "--variants", "qrdqn [lr=1e-4]"]) == 2
+    err = capsys.readouterr().err
+    assert "qrdqn [lr=1e-4]" in err and "present: ['dqn', 'qrdqn', 'qrdqn [lr=1e-3]']" in err
+    assert plot.main([str(root), "--window", "10", "--out", str(out), "--variants", "dqn",
+                      "--compare", "qrdqn:dqn"]) == 2
+    assert "variant(s) ['qrdqn']" in capsys.readouterr().err
+    assert plot.main([str(root), "--window", "10", "--out", str(out), "--compare", "qrdqn>dqn"]) == 2
+    assert "is not X:Y" in capsys.readouterr().err
+
+
+def _documented_plot_commands() -> list[tuple[str, list[str]]]:
+    """Every `python scripts/plot.py ...` command of README.md and docs/results.md, as argv lists."""
+    import shlex
+    repo = Path(__file__).resolve().parents[1]
+    commands = []
+    for doc in ("README.md", "docs/results.md"):
+        text = (repo / doc).read_text().replace("\\\n", " ")  # join continued lines
+        for line in text.splitlines():
+            line = line.split("  #")[0].strip()
+            if line.startswith("python scripts/plot.py "):
+                commands.append((doc, shlex.split(line)[2:]))
+    return commands
+
+
+def test_documented_plot_commands_parse_and_name_tracked_variants():
+    repo = Path(__file__).resolve().parents[1]
+    commands = _documented_plot_commands()
+    assert len(commands) >= 8
+    for doc, argv in commands:
+        args = plot.build_parser().parse_args(argv)  # a stale flag exits here
+        root = repo / args.root
+        if not root.exists():
+            continue  # results/stability: its runs are not tracked (docs/results.md, "Data")
+        runs = [r for r in plot.load_runs(root) if not args.envs or r.env in args.envs]
+        present = {r.variant for r in runs}
+        named = list(args.variants or []) + [v for c in args.compare for v in c.split(":", 1)]
+        # an env without tracked runs yet (its section says so) names nothing to check
+        if runs:
+            assert set(named) <= present, (doc, argv, sorted(set(named) - present))
