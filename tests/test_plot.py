@@ -243,7 +243,7 @@ def test_variants_filter_and_unknown_variant_names_are_errors(tmp_path, capsys):
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--out", str(out),
                       "--variants", "dqn", "qrdqn"]) == 0
     rows = list(csv.DictReader(open(out / "final_scores.csv")))
-    assert sorted((r["algo"], r["tag"]) for r in rows) == [("dqn", ""), ("dqn", ""), ("qrdqn", ""), ("qrdqn", "")]
+    assert sorted((r["algo"], r["tag"]) for r in rows) == [("dqn", "")] * 2 + [("qrdqn", "")] * 2
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--out", str(out),
                       "--variants", "qrdqn", "qrdqn [lr=1e-3]", "--compare", "qrdqn [lr=1e-3]:qrdqn"]) == 0
     assert "| qrdqn [lr=1e-3] > qrdqn | 2 vs 2 | 1.000" in (out / "summary.md").read_text()
