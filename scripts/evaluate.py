@@ -1,6 +1,7 @@
 """Roll out the final policies of an experiment and report how and where their episodes end.
 
     python scripts/evaluate.py results/<experiment> [--envs lanekeeping] [--algos sac qrsac] [--episodes 5]
+        [--variants qrsac "qrsac [critic_hidden_sizes=512-512-512]"]
 
 A learning curve says how much return a run collects, not why an episode stops. This loads each run's
 `checkpoint.pt` (a finished run's final one) as the agent class named in `config.json`, plays
@@ -34,11 +35,13 @@ FIELDS = ("env", "algo", "tag", "seed", "episode", "env_seed", "return", "length
           "distance", "run_dir")
 
 
-def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None) -> list[plot.Run]:
+def find_runs(root: Path, envs: list[str] | None, algos: list[str] | None,
+              variants: list[str] | None = None) -> list[plot.Run]:
     """The runs of `plot.load_runs` (same run-dir layout and metadata, finished runs only) that hold a
-    checkpoint."""
+    checkpoint; `variants` names them as plot.py does ('qrsac' the preset alone, 'qrsac [tag]')."""
     return [run for run in plot.load_runs(root) if (run.run_dir / "checkpoint.pt").exists() and run.agent
-            and (envs is None or run.env in envs) and (algos is None or run.algo in algos)]
+            and (envs is None or run.env in envs) and (algos is None or run.algo in algos)
+            and (variants is None or run.variant in variants)]
 
 
 def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
@@ -96,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("root", help="experiment folder (results/<experiment>) or one run dir")
     p.add_argument("--envs", nargs="+", help="only these envs")
     p.add_argument("--algos", nargs="+", help="only these algorithms")
+    p.add_argument("--variants", nargs="+", metavar="VARIANT",
+                   help="only these variants, named as in plot.py's summary.md: 'dqn' the preset alone, "
+                        "'dqn [target_update_interval=500]' one override tag")
     p.add_argument("--episodes", type=int, default=5, help="episodes per run (default 5)")
     p.add_argument("--seed", type=int, default=10_000, help="env seed of the first episode (default 10000)")
     p.add_argument("--stochastic", action="store_true", help="sample the policy instead of acting greedily")
@@ -112,7 +118,10 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     root = Path(args.root)
-    runs = find_runs(root, args.envs, args.algos)
+    runs = find_runs(root, args.envs, args.algos, args.variants)
+    unknown = sorted(set(args.variants or []) - {run.variant for run in runs})
+    if unknown:  # a misspelt name would otherwise leave a variant out without a word
+        raise SystemExit(f"evaluate: no run dir with checkpoint.pt of variant(s) {unknown} below {root}")
     if not runs:
         print(f"evaluate: no run dir with checkpoint.pt below {root}", file=sys.stderr)
         return 1

@@ -46,5 +46,9 @@ def test_evaluate_replays_the_checkpoints_greedy_policy_and_reports_where_it_end
                               for r in rows])
     assert "| lanekeeping-relative | dqn | 2 x 2 |" in table
     assert evaluate.main([str(root), "--algos", "sac"]) == 1      # nothing to evaluate
+    assert [r.variant for r in evaluate.find_runs(root, None, None, ["dqn"])] == ["dqn", "dqn"]
+    assert evaluate.find_runs(root, None, None, ["dqn [tau=0.5]"]) == []
+    with pytest.raises(SystemExit, match=r"variant\(s\) \['dqn \[tau=0.5\]'\]"):
+        evaluate.main([str(root), "--variants", "dqn", "dqn [tau=0.5]"])
     with pytest.raises(SystemExit, match="--episodes"):
         evaluate.main([str(root), "--episodes", "0"])
