@@ -543,6 +543,7 @@ def main(argv=None) -> int:
     unknown = [v for v in args.variants or [] if v not in present]
     if args.variants:
         runs = [r for r in runs if r.variant in args.variants]
+    kept = {r.variant for r in runs}
     extra = []
     for c in args.compare:
         x, sep, y = c.partition(":")
@@ -550,7 +551,7 @@ def main(argv=None) -> int:
             print(f"plot: --compare {c!r} is not X:Y", file=sys.stderr)
             return 2
         extra.append((x, y))
-        unknown += [v for v in (x, y) if v not in {r.variant for r in runs} and v not in unknown]
+        unknown += [v for v in (x, y) if v not in kept and v not in unknown]
     if unknown:
         print(f"plot: no finished runs of variant(s) {unknown} after --envs / --algos / --variants; "
               f"present: {present}", file=sys.stderr)

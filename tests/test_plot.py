@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -261,7 +262,6 @@ def test_variants_filter_and_unknown_variant_names_are_errors(tmp_path, capsys):
 
 def _documented_plot_commands() -> list[tuple[str, list[str]]]:
     """Every `python scripts/plot.py ...` command of README.md and docs/results.md, as argv lists."""
-    import shlex
     repo = Path(__file__).resolve().parents[1]
     commands = []
     for doc in ("README.md", "docs/results.md"):
