@@ -22,6 +22,10 @@ target forward per minibatch. With the CartPole preset (C=100, batch 256, buffer
 rows of target forward per C steps instead of 25600; where it would be more work (small C, large buffer)
 the per-minibatch forward is used. With the cache, the target y is computed in numpy (the same bits) and
 s' is not read. Acting and each cache entry use a one-row numpy forward on views of the live weights.
+numpy's OpenBLAS picks its matmul kernel for the CPU it runs on, and kernels round differently, so a
+seeded DQN run repeats bit for bit on one machine but can take another path on a CPU that gets another
+kernel (docs/results.md section 3: on cruise control the torch-only QR-DQN repeated across machines,
+DQN did not; `OPENBLAS_CORETYPE=Sandybridge` changes DQN's first episode here).
 
 This file is also the reference for the agent contract that every dsac agent follows (constructor
 errors, learn / predict / evaluate, bit-identical save / load, run directory, CLI); the helpers marked
@@ -414,6 +418,8 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
     """Train from the command line; re-running on an existing run dir resumes from its checkpoint."""
     parser = build_parser(agent_cls, config_cls)
     args = parser.parse_args(argv)
+    if args.eval_episodes < 0:
+        parser.error(f"--eval-episodes must be >= 0 (0: no final evaluation), got {args.eval_episodes}")
     field_names = [f.name for f in dataclasses.fields(config_cls)]
     overrides = {}
     if args.config:
@@ -437,9 +443,13 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
         agent.learn(remaining, progress_bar=not args.no_progress, run_dir=run_dir,
                     checkpoint_every=args.checkpoint_every)
     plot_learning_curve(run_dir, f"{name} on {args.env} (seed {agent.config.seed})")
-    returns = agent.evaluate(args.eval_episodes)
-    print(f"{name} on {args.env}: {agent.num_timesteps} steps, {agent.num_episodes} episodes; "
-          f"final evaluation return {returns.mean():.2f} +- {returns.std():.2f} over {len(returns)} episodes")
+    if args.eval_episodes:
+        returns = agent.evaluate(args.eval_episodes)
+        result = (f"final evaluation return {returns.mean():.2f} +- {returns.std():.2f} "
+                  f"over {len(returns)} episodes")
+    else:
+        result = "no final evaluation (--eval-episodes 0)"  # not the nan mean of zero returns
+    print(f"{name} on {args.env}: {agent.num_timesteps} steps, {agent.num_episodes} episodes; {result}")
     print(f"results written to {run_dir}/ (config.json, episodes.csv, metrics.csv, checkpoint.pt, "
           "learning_curve.png)")
 
@@ -481,6 +491,9 @@ class DQN:
         self._episode_return = 0.0
         self._episode_length = 0
         self._elapsed = 0.0  # wall seconds spent in learn(), over all sessions
+        # (loss, mean q) of each update since the last metrics row; checkpointed, so a resume logs it whole
+        self._pending_losses: list[float] = []
+        self._pending_q_means: list[float] = []
         self._eval_env = None
         self._numpy_views: dict = {}  # id(net) -> (parameters, their data pointers, numpy views); `_q_one`
 
@@ -639,7 +652,7 @@ class DQN:
         next_checkpoint = (self.num_timesteps // checkpoint_every + 1) * checkpoint_every
         bar = tqdm(total=total_steps, disable=not progress_bar, unit="step", dynamic_ncols=True)
         recent = deque((r for _, r, _ in self.episodes[-20:]), maxlen=20)
-        losses, q_means = [], []
+        losses, q_means = self._pending_losses, self._pending_q_means  # since the last metrics row
         start, last_log_time, last_log_step = time.perf_counter(), time.perf_counter(), self.num_timesteps
         try:
             while self.num_timesteps < end:
@@ -688,7 +701,8 @@ class DQN:
                         logger.metrics([t, self._elapsed + now - start, float(np.mean(losses)) if losses else "",
                                         float(np.mean(q_means)) if q_means else "", self.epsilon, sps,
                                         self.num_episodes])
-                    losses, q_means = [], []
+                    losses.clear()
+                    q_means.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     refresh=False)
                 if t % 100 == 0:
@@ -728,6 +742,7 @@ class DQN:
                 "in_episode": self._obs is not None,
             },
             "episodes": torch.tensor(self.episodes, dtype=torch.float64).reshape(-1, 3),
+            "pending_metrics": {"losses": list(self._pending_losses), "q_means": list(self._pending_q_means)},
             "rng": {
                 "agent": rng_state(self.rng),
                 "env": rng_state(self.env.unwrapped.np_random),
@@ -765,6 +780,9 @@ class DQN:
         agent.n_updates = int(counters["n_updates"])
         agent._elapsed = float(counters["elapsed"])
         agent.episodes = [(int(s), float(r), int(n)) for s, r, n in state["episodes"].tolist()]
+        pending = state.get("pending_metrics", {})  # absent in checkpoints from before it was saved
+        agent._pending_losses = [float(v) for v in pending.get("losses", [])]
+        agent._pending_q_means = [float(v) for v in pending.get("q_means", [])]
         set_rng_state(agent.rng, state["rng"]["agent"])
         set_rng_state(agent.env.unwrapped.np_random, state["rng"]["env"])
         torch.set_rng_state(state["rng"]["torch"])

@@ -898,6 +898,8 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
     """Train from the command line; re-running on an existing run dir resumes from its checkpoint."""
     parser = build_parser(agent_cls, config_cls)
     args = parser.parse_args(argv)
+    if args.eval_episodes < 0:
+        parser.error(f"--eval-episodes must be >= 0 (0: no final evaluation), got {args.eval_episodes}")
     field_names = [f.name for f in dataclasses.fields(config_cls)]
     overrides = {}
     if args.config:
@@ -921,9 +923,13 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
         agent.learn(remaining, progress_bar=not args.no_progress, run_dir=run_dir,
                     checkpoint_every=args.checkpoint_every)
     plot_learning_curve(run_dir, f"{name} on {args.env} (seed {agent.config.seed})")
-    returns = agent.evaluate(args.eval_episodes)
-    print(f"{name} on {args.env}: {agent.num_timesteps} steps, {agent.num_episodes} episodes; "
-          f"final evaluation return {returns.mean():.2f} +- {returns.std():.2f} over {len(returns)} episodes")
+    if args.eval_episodes:
+        returns = agent.evaluate(args.eval_episodes)
+        result = (f"final evaluation return {returns.mean():.2f} +- {returns.std():.2f} "
+                  f"over {len(returns)} episodes")
+    else:
+        result = "no final evaluation (--eval-episodes 0)"  # not the nan mean of zero returns
+    print(f"{name} on {args.env}: {agent.num_timesteps} steps, {agent.num_episodes} episodes; {result}")
     print(f"results written to {run_dir}/ (config.json, episodes.csv, metrics.csv, checkpoint.pt, "
           "learning_curve.png)")
 
@@ -980,6 +986,8 @@ class _SoftAgent:
         self._episode_return = 0.0
         self._episode_length = 0
         self._elapsed = 0.0  # wall seconds spent in learn(), over all sessions
+        # statistics of each update since the last metrics row; checkpointed, so a resume logs it whole
+        self._pending_stats: list[tuple[float, ...]] = []
         self._eval_env = None
 
     def _validate(self) -> None:
@@ -1100,7 +1108,7 @@ class _SoftAgent:
         next_checkpoint = (self.num_timesteps // checkpoint_every + 1) * checkpoint_every
         bar = tqdm(total=total_steps, disable=not progress_bar, unit="step", dynamic_ncols=True)
         recent = deque((r for _, r, _ in self.episodes[-20:]), maxlen=20)
-        stats = []
+        stats = self._pending_stats  # since the last metrics row
         start, last_log_time, last_log_step = time.perf_counter(), time.perf_counter(), self.num_timesteps
         try:
             while self.num_timesteps < end:
@@ -1144,7 +1152,7 @@ class _SoftAgent:
                         means = [float(v) for v in np.mean(stats, axis=0)] if stats else [""] * 4
                         logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha, means[2],
                                         means[3], sps, self.num_episodes])
-                    stats = []
+                    stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)
                 if t % 100 == 0:
@@ -1189,6 +1197,7 @@ class _SoftAgent:
                 "in_episode": self._obs is not None,
             },
             "episodes": torch.tensor(self.episodes, dtype=torch.float64).reshape(-1, 3),
+            "pending_metrics": [list(s) for s in self._pending_stats],
             "rng": {
                 "agent": rng_state(self.rng),
                 "env": rng_state(self.env.unwrapped.np_random),
@@ -1227,6 +1236,8 @@ class _SoftAgent:
         agent.n_updates = int(counters["n_updates"])
         agent._elapsed = float(counters["elapsed"])
         agent.episodes = [(int(s), float(r), int(n)) for s, r, n in state["episodes"].tolist()]
+        # absent in checkpoints from before it was saved
+        agent._pending_stats = [tuple(float(v) for v in s) for s in state.get("pending_metrics", [])]
         set_rng_state(agent.rng, state["rng"]["agent"])
         set_rng_state(agent.env.unwrapped.np_random, state["rng"]["env"])
         agent.generator.set_state(state["rng"]["torch"])

@@ -176,6 +176,13 @@ def test_save_load_round_trip_and_one_update(name, tmp_path):
     assert len(no_buffer.buffer) == 0
 
 
+def metrics_rows(run_dir):
+    """metrics.csv without its wall-clock columns."""
+    header, *rows = [line.split(",") for line in (run_dir / "metrics.csv").read_text().splitlines()]
+    keep = [i for i, column in enumerate(header) if column not in ("time", "steps_per_s")]
+    return [[row[i] for i in keep] for row in rows]
+
+
 @pytest.mark.parametrize("name", AGENTS)
 def test_bit_identical_continuation(name, tmp_path):
     total = 2 * STEPS
@@ -184,12 +191,21 @@ def test_bit_identical_continuation(name, tmp_path):
     ends = [s for s, _, _ in reference.episodes if STEPS // 2 <= s <= total - 50]
     assert ends, "no episode ended in the window; lengthen the test run"
     k = ends[0]
-    first = make(name).learn(k)
+    # a metrics row every `log` steps, with the checkpoint between two rows: the row after it averages
+    # updates from before and after the resume
+    log = next(n for n in (37, 41, 43) if k % n)
+    logged = make(name).learn(total, run_dir=tmp_path / "ref", log_interval=log)
+    first = make(name).learn(k, run_dir=tmp_path / "cut", log_interval=log)
     first.save(tmp_path / "k.pt")
-    resumed = getattr(dsac, name).load(tmp_path / "k.pt").learn(total - k)
+    resumed = getattr(dsac, name).load(tmp_path / "k.pt").learn(total - k, run_dir=tmp_path / "cut",
+                                                                log_interval=log)
     assert resumed.num_timesteps == total
-    assert resumed.episodes == reference.episodes
-    assert_states_equal(reference.state_dict(), resumed.state_dict())
+    assert resumed.episodes == reference.episodes == logged.episodes
+    assert_states_equal(logged.state_dict(), resumed.state_dict())
+    # logging (and its interval) changes nothing but the statistics waiting for the next row
+    assert_states_equal(reference.state_dict(), logged.state_dict(), skip=("elapsed", "pending_metrics"))
+    assert len(metrics_rows(tmp_path / "ref")) == total // log
+    assert metrics_rows(tmp_path / "cut") == metrics_rows(tmp_path / "ref")
 
 
 class HugeReward(gym.Wrapper):
@@ -247,6 +263,20 @@ def test_cli_run_dir_and_resume(name, tmp_path):
     steps = [int(line.split(",")[0]) for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps) and len(steps) == len(set(steps))
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"] == 500
+
+
+def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp_path):
+    # cli_main is one function copied into every agent file (test_copies), so DQN stands for all
+    env, tiny, _, module = CASES["DQN"]
+    flags = [x for k, v in tiny.items() for x in ("--" + k.replace("_", "-"), str(v))
+             if not isinstance(v, tuple)]
+    base = [sys.executable, "-m", module, "--env", env, "--run-dir", str(tmp_path / "run"), "--no-progress",
+            "--threads", "1", "--total-steps", "50", *flags]
+    out = subprocess.run([*base, "--eval-episodes", "0"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "no final evaluation" in out.stdout and "nan" not in out.stdout + out.stderr
+    out = subprocess.run([*base, "--eval-episodes", "-1"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and "--eval-episodes must be >= 0" in out.stderr
 
 
 @pytest.mark.parametrize("name", AGENTS)
