@@ -582,7 +582,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
     run.add_argument("--config", default=None, help="JSON file of config fields (CLI flags win)")
     run.add_argument("--fresh", action="store_true", help="start over instead of resuming the run dir")
-    run.add_argument("--eval-episodes", type=int, default=10, help="deterministic episodes at the end")
+    run.add_argument("--eval-episodes", type=int, default=10,
+                     help="deterministic episodes at the end (0: no final evaluation)")
     run.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     hyper = parser.add_argument_group("hyperparameters (defaults, then the env's preset, then --config)")

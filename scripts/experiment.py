@@ -6,7 +6,9 @@ writes the usual run directory at
     <results>/<experiment>/<env>/<algo>[/<override-tag>]/seed<k>/
 
 plus three files of this script: `spec.json` (what the run is), `overrides.json` (the config handed to
-the agent CLI with `--config`), `run.log` (the CLI's output) and, once it has finished, `done.json`.
+the agent CLI with `--config`), `run.log` (the CLI's output, after one line per launch with the command
+and one with the platform: versions, torch's CPU capability, numpy's BLAS kernel, the CPU) and, once it
+has finished, `done.json`.
 
 Examples:
 
@@ -23,8 +25,8 @@ moment (Ctrl-C, `kill -9`, a node going down) and re-run it: what finished is sk
 interrupted continues from its last periodic checkpoint. Because the periodic checkpoints are taken at
 episode boundaries and resume bit-identically (the agent contract), the re-run's `episodes.csv` equals
 an uninterrupted run's in the `step`, `return` and `length` columns, row for row (the `time` column is
-wall-clock and differs). What does differ after a resume: `metrics.csv` rows hold wall time and steps/s,
-and the first row after a resume averages loss and q over the steps since the resume only. Re-running
+wall-clock and differs), and so does `metrics.csv` except its wall-clock columns (`time`, `steps_per_s`):
+the checkpoint holds the update statistics that wait for the next metrics row. Re-running
 with a larger `--total-steps` extends finished runs from their final checkpoint, which was taken
 mid-episode: that episode is dropped and a new one starts, so an extended run is NOT identical to a run
 launched with the larger total from the start.
@@ -277,6 +279,29 @@ def last_step(run_dir: str | os.PathLike) -> int:
     return best
 
 
+def platform_summary() -> str:
+    """One line of what, besides the code, the config and the seed, decides a run's last bits: the Python,
+    torch and numpy versions, torch's CPU kernel level, the BLAS library numpy loaded with the kernel it
+    picked for this CPU (OpenBLAS chooses per CPU; DQN's numpy forward follows it, docs/results.md
+    section 3), and the CPU model. Written to run.log at every launch, so a run resumed elsewhere says so."""
+    import platform
+
+    import numpy as np
+    import torch
+    from threadpoolctl import threadpool_info
+
+    blas = [f"{lib.get('internal_api')} {lib.get('version')} {lib.get('architecture')}"
+            for lib in threadpool_info() if lib.get("user_api") == "blas"]
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    return (f"platform: python {platform.python_version()}, torch {torch.__version__} (cpu capability "
+            f"{torch.backends.cpu.get_cpu_capability()}), numpy {np.__version__} "
+            f"(blas {'; '.join(blas) or 'not found'}), cpu {cpu} ({os.cpu_count()} cores), "
+            f"{platform.system()} {platform.release()}")
+
+
 def _limit_threads() -> None:
     """One torch (and BLAS/OpenMP) thread, set before torch is imported."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -331,6 +356,7 @@ def run_one(spec: RunSpec) -> dict:
                 contextlib.redirect_stderr(log):
             print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {' '.join(argv)}",
                   flush=True)
+            print(platform_summary(), flush=True)
             try:
                 module.main(argv)
             except SystemExit as err:  # argparse errors

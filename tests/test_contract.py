@@ -287,6 +287,7 @@ def test_cli_help_lists_every_field(name):
     config = getattr(dsac, name)("cartpole" if CASES[name][0] == "cartpole" else CASES[name][0]).config
     for field in vars(config):
         assert "--" + field.replace("_", "-") in out.stdout, field
+    assert "at the end (0: no final evaluation)" in " ".join(out.stdout.split())  # argparse wraps lines
 
 
 # agent -> (config field, optimizer attribute, default epsilon; None = 0.01 / batch_size) of the quantile critics

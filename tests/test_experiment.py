@@ -179,6 +179,11 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     resumed = [d for d in interrupted if "resuming" in (d / "run.log").read_text()]
     assert resumed, f"no run resumed from a checkpoint (steps at the kill: {partial_steps})"
     assert [episodes(d) for d in dirs] == reference
+    for d in dirs:  # each launch of a run logs its command, then the platform it ran on
+        lines = (d / "run.log").read_text().splitlines()
+        launches = [i for i, line in enumerate(lines) if line.startswith("--- ")]
+        assert len(launches) == (2 if d in resumed else 1), lines
+        assert all(lines[i + 1] == experiment.platform_summary() for i in launches), lines
 
     # 4. a third launch skips everything and touches nothing
     mtimes = [(d / "episodes.csv").stat().st_mtime_ns for d in dirs]
@@ -186,6 +191,21 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
                          text=True).stdout
     assert "0 runs done, 2 skipped" in out
     assert [(d / "episodes.csv").stat().st_mtime_ns for d in dirs] == mtimes
+
+
+def test_platform_line_names_what_decides_the_last_bits():
+    import numpy as np
+    import torch
+    from threadpoolctl import threadpool_info
+
+    line = experiment.platform_summary()
+    assert line.startswith("platform: python ") and "\n" not in line
+    assert f"torch {torch.__version__} (cpu capability {torch.backends.cpu.get_cpu_capability()})" in line
+    assert f"numpy {np.__version__} (blas " in line and f"({os.cpu_count()} cores)" in line
+    kernels = [lib["architecture"] for lib in threadpool_info()
+               if lib.get("user_api") == "blas" and lib.get("architecture")]
+    assert kernels, "numpy loaded no BLAS that reports its kernel (pip's numpy ships OpenBLAS)"
+    assert all(kernel in line for kernel in kernels), (kernels, line)
 
 
 def test_failed_run_is_reported_and_the_others_finish(tmp_path):
