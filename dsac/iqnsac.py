@@ -75,6 +75,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -435,6 +436,24 @@ class Temperature(nn.Module):
 
     def forward(self) -> torch.Tensor:
         return self.log_alpha.exp()
+
+
+# Copied from dsac.sac.bf16_autocast
+def bf16_autocast(agent: str, precision: str, device: torch.device):
+    """The context manager of the update passes: bf16 autocast for precision='bf16', else a no-op.
+
+    Warns on an x86 CPU without AVX512, where torch's bf16 matmuls are slow: on an AVX2 EPYC, one
+    thread, a 256 x 256 matmul took 39.5 ms in bf16 against 0.8 in fp32, and SAC on Pendulum ran at
+    4.7 steps/s against 79.3.
+    """
+    if precision != "bf16":
+        return contextlib.nullcontext
+    avx2, avx512 = (getattr(torch.cpu, f"_is_{isa}_supported", lambda: None)() for isa in ("avx2", "avx512"))
+    if device.type == "cpu" and avx2 and not avx512:
+        warnings.warn(f"{agent}: precision='bf16' on a CPU without AVX512 runs torch's slow bf16 matmuls "
+                      "(training measured 17x slower than fp32 on AVX2); use precision='fp32' here",
+                      stacklevel=3)
+    return lambda: torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 # Copied from dsac.sac.polyak_update
@@ -1134,8 +1153,7 @@ class _SoftAgent:
         self.buffer = self._make_buffer()
         self.rng = np.random.default_rng(cfg.seed)  # warm-up actions
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)  # policy noise, taus, a''
-        self._autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if cfg.precision == "bf16" \
-            else contextlib.nullcontext
+        self._autocast = bf16_autocast(type(self).__name__, cfg.precision, device)
         self.num_timesteps = 0
         self.num_episodes = 0
         self.n_updates = 0

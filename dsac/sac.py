@@ -41,10 +41,11 @@ Choices where the thesis is silent or ambiguous (each is a config field or docum
 - The critics are one ensemble evaluated in a single batched pass (stacked weights, torch.baddbmm);
   `n_critics=2` is the twin minimum of Sec. 3.4, `n_critics=1` a single critic.
 - `precision="bf16"` runs the forward and backward passes of the update under bf16 autocast with fp32
-  master weights and fp32 losses; fp32 is the default. On this project's CPUs (AVX512-BF16) bf16 trained
-  Pendulum-v1 as fp32 did (seeds 0 and 1 passed -250 at the first evaluation, step 5000: -150.9 and -171.8
-  against -148 and -173) at 1.75x SB3's steps/s (fp32: 1.23x). It stays opt-in: the network outputs are
-  bf16 (8-bit mantissa), so a q of ~100 is resolved to ~0.5, too coarse for tasks with close action values.
+  master weights and fp32 losses; fp32 is the default. On an AVX512-BF16 CPU bf16 trained Pendulum-v1
+  as fp32 did (seeds 0 and 1 passed -250 at the first evaluation, step 5000: -150.9 and -171.8 against
+  -148 and -173) at 1.75x SB3's steps/s (fp32: 1.23x). On an x86 CPU without AVX512 it is 17x slower than
+  fp32 (`bf16_autocast` warns). It stays opt-in: the network outputs are bf16 (8-bit mantissa), so a q of
+  ~100 is resolved to ~0.5, too coarse for tasks with close action values.
 
 All randomness of training (uniform warm-up actions, policy noise, replay sampling) comes from the agent's
 own generators, which `state_dict` saves, so two agents in one process stay independent and a saved agent
@@ -67,6 +68,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -240,6 +242,23 @@ class Temperature(nn.Module):
 
     def forward(self) -> torch.Tensor:
         return self.log_alpha.exp()
+
+
+def bf16_autocast(agent: str, precision: str, device: torch.device):
+    """The context manager of the update passes: bf16 autocast for precision='bf16', else a no-op.
+
+    Warns on an x86 CPU without AVX512, where torch's bf16 matmuls are slow: on an AVX2 EPYC, one
+    thread, a 256 x 256 matmul took 39.5 ms in bf16 against 0.8 in fp32, and SAC on Pendulum ran at
+    4.7 steps/s against 79.3.
+    """
+    if precision != "bf16":
+        return contextlib.nullcontext
+    avx2, avx512 = (getattr(torch.cpu, f"_is_{isa}_supported", lambda: None)() for isa in ("avx2", "avx512"))
+    if device.type == "cpu" and avx2 and not avx512:
+        warnings.warn(f"{agent}: precision='bf16' on a CPU without AVX512 runs torch's slow bf16 matmuls "
+                      "(training measured 17x slower than fp32 on AVX2); use precision='fp32' here",
+                      stacklevel=3)
+    return lambda: torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
@@ -654,8 +673,7 @@ class SAC:
                                    seed=cfg.seed, device=device)
         self.rng = np.random.default_rng(cfg.seed)  # warm-up actions
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)  # policy noise
-        self._autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if cfg.precision == "bf16" \
-            else contextlib.nullcontext
+        self._autocast = bf16_autocast("SAC", cfg.precision, device)
         self.num_timesteps = 0
         self.num_episodes = 0
         self.n_updates = 0

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -317,3 +318,24 @@ def test_quantile_critic_adam_eps(name):
     for bad in (0.0, -1e-8):
         with pytest.raises(ValueError, match=f"^{name}.*{field}"):
             make(name, **{field: bad})
+
+
+BF16_AGENTS = [n for n in AGENTS
+               if "precision" in {f.name for f in dataclasses.fields(getattr(dsac, n + "Config"))}]
+
+
+@pytest.mark.parametrize("name", BF16_AGENTS)
+def test_bf16_on_a_cpu_without_avx512_warns_by_name(name, monkeypatch):
+    """Without AVX512 torch's bf16 matmuls are slow (50x fp32 at 256 x 256 on an AVX2 EPYC)."""
+    monkeypatch.setattr(torch.cpu, "_is_avx2_supported", lambda: True)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_supported", lambda: False)
+    message = rf"^{name}: precision='bf16' on a CPU without AVX512.*precision='fp32'"
+    with pytest.warns(UserWarning, match=message):
+        make(name, precision="bf16")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make(name)  # fp32: silent
+        monkeypatch.setattr(torch.cpu, "_is_avx512_supported", lambda: True)
+        agent = make(name, precision="bf16")  # AVX512: silent
+    with agent._autocast():
+        assert torch.get_autocast_dtype("cpu") == torch.bfloat16 and torch.is_autocast_enabled("cpu")
