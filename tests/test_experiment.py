@@ -137,6 +137,12 @@ def run_dirs(results: Path, name: str) -> list[Path]:
     return [results / name / "cartpole" / "dqn" / f"seed{k}" for k in range(2)]
 
 
+def launch_lines(run_dir: Path) -> list[str]:
+    """The `--- <time> <command>` line each launch of a run writes to its run.log."""
+    log = run_dir / "run.log"
+    return [line for line in log.read_text().splitlines() if line.startswith("--- ")] if log.exists() else []
+
+
 def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     # 1. the reference: an uninterrupted experiment
     subprocess.run(command(tmp_path, "ref"), check=True, timeout=300, cwd=ROOT)
@@ -171,18 +177,22 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     interrupted = [d for d in dirs if not (d / "done.json").exists()]
     assert interrupted, "no run was interrupted"
     partial_steps = {d: experiment.last_step(d) for d in interrupted}
+    # A run killed before its first checkpoint (a worker that started late on a loaded machine) starts over.
+    checkpointed = [d for d in interrupted if (d / "checkpoint.pt").exists()]
+    assert checkpointed, "no interrupted run had a checkpoint"
+    launches_at_kill = {d: launch_lines(d) for d in dirs}
 
     # 3. re-run: finished runs are skipped, interrupted ones resume from their checkpoint
     out = subprocess.run(command(tmp_path, "cut"), check=True, timeout=300, cwd=ROOT, capture_output=True,
                          text=True).stdout
     assert "2 runs" in out or "1 runs" in out
     resumed = [d for d in interrupted if "resuming" in (d / "run.log").read_text()]
-    assert resumed, f"no run resumed from a checkpoint (steps at the kill: {partial_steps})"
+    assert resumed == checkpointed, f"steps at the kill: {partial_steps}, resumed: {resumed}"
     assert [episodes(d) for d in dirs] == reference
     for d in dirs:  # each launch of a run logs its command, then the platform it ran on
         lines = (d / "run.log").read_text().splitlines()
         launches = [i for i, line in enumerate(lines) if line.startswith("--- ")]
-        assert len(launches) == (2 if d in resumed else 1), lines
+        assert len(launches) == len(launches_at_kill[d]) + (d in interrupted), lines
         assert all(lines[i + 1] == experiment.platform_summary() for i in launches), lines
 
     # 4. a third launch skips everything and touches nothing
