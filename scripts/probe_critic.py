@@ -93,7 +93,8 @@ def probe(agent, env, controller, env_seed: int, grid: int) -> list[dict]:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path, help="a run dir with checkpoint.pt and config.json")
-    parser.add_argument("--seed", type=int, default=10000, help="env seed of the episode (scripts/evaluate.py's first)")
+    parser.add_argument("--seed", type=int, default=10000,
+                        help="env seed of the episode (scripts/evaluate.py's first)")
     parser.add_argument("--grid", type=int, default=401,
                         help="actions swept for the critic's argmax, evenly over the action space (>= 2)")
     parser.add_argument("--last", type=int, default=40, help="steps printed, from the episode's end")
