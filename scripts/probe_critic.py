@@ -108,13 +108,12 @@ def main(argv=None) -> None:
         sys.exit(f"probe_critic: no {checkpoint} (checkpoints are not tracked; re-run the experiment here)")
     torch.set_num_threads(args.threads)
     import dsac
-    import envs
     from envs.controllers import make_controller
 
     config = json.loads((args.run_dir / "config.json").read_text())
     agent = getattr(dsac, config["agent"]).load(checkpoint, load_buffer=False)
     env_name = config["env"]
-    rows = probe(agent, envs.make(env_name), make_controller(env_name), args.seed, args.grid)
+    rows = probe(agent, agent.env, make_controller(env_name), args.seed, args.grid)  # as scripts/evaluate.py
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         with open(args.out / "probe.csv", "w", newline="") as f:
