@@ -31,6 +31,9 @@ with a larger `--total-steps` extends finished runs from their final checkpoint,
 mid-episode: that episode is dropped and a new one starts, so an extended run is NOT identical to a run
 launched with the larger total from the start.
 
+`--threads N` gives each run N torch threads (default 1); a run with N threads equals, bit for bit, only
+runs with N threads, since the thread count changes the order of float sums.
+
 Each run's `spec.json` records the algorithm, env, seed and overrides; launching a different config into
 an existing run directory is refused (use another `--name`, or delete the directory).
 """
@@ -47,7 +50,7 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 ALGOS = ("dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac")
@@ -72,6 +75,7 @@ class RunSpec:
     checkpoint_every: int
     eval_episodes: int
     run_dir: str
+    threads: int = 1  # torch threads of the run; a launch setting, not part of what the run is
 
     def identity(self) -> dict:
         """What makes two specs the same run (the step budget may change between launches)."""
@@ -302,13 +306,13 @@ def platform_summary() -> str:
             f"{platform.system()} {platform.release()}")
 
 
-def _limit_threads() -> None:
-    """One torch (and BLAS/OpenMP) thread, set before torch is imported."""
+def _limit_threads(threads: int = 1) -> None:
+    """`threads` torch (and BLAS/OpenMP) threads, set before torch is imported."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = "1"
+        os.environ[var] = str(threads)
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
 
 
 def _die_with_parent() -> None:
@@ -338,7 +342,7 @@ def run_one(spec: RunSpec) -> dict:
     import fcntl
     import importlib
 
-    _limit_threads()
+    _limit_threads(spec.threads)
     run_dir = Path(spec.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -350,7 +354,7 @@ def run_one(spec: RunSpec) -> dict:
         write_json(run_dir / "overrides.json", {**spec.overrides, "seed": spec.seed})
         argv = ["--env", spec.env, "--total-steps", str(spec.total_steps), "--run-dir", str(run_dir),
                 "--checkpoint-every", str(spec.checkpoint_every), "--config", str(run_dir / "overrides.json"),
-                "--eval-episodes", str(spec.eval_episodes), "--threads", "1", "--no-progress"]
+                "--eval-episodes", str(spec.eval_episodes), "--threads", str(spec.threads), "--no-progress"]
         module = importlib.import_module(f"dsac.{spec.algo}")
         with open(run_dir / "run.log", "a") as log, contextlib.redirect_stdout(log), \
                 contextlib.redirect_stderr(log):
@@ -390,8 +394,9 @@ class SlurmRun:
 
 
 def local_executor(workers: int) -> cf.Executor:
-    """A process pool: spawned workers (no torch state shared with the launcher), one torch thread each,
-    a fresh process per run (a run's global state never leaks into the next)."""
+    """A process pool: spawned workers (no torch state shared with the launcher; each run sets its own
+    torch threads, `RunSpec.threads`), a fresh process per run (a run's global state never leaks into the
+    next)."""
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                   initializer=init_local_worker, max_tasks_per_child=1)
 
@@ -508,7 +513,9 @@ def check_specs(runs: list[RunSpec]) -> None:
                          + "\n".join(conflicts))
     for spec in runs:
         Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
-        write_json(Path(spec.run_dir) / "spec.json", asdict(spec))
+        # Threads are per launch (each launch line in run.log names them), so spec.json leaves them out.
+        saved = {k: v for k, v in asdict(spec).items() if k != "threads"}
+        write_json(Path(spec.run_dir) / "spec.json", saved)
 
 
 def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = True) -> dict:
@@ -588,7 +595,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="config field to sweep (each value gets its own <override-tag> dir); repeatable")
     p.add_argument("--results", default="results", help="results root (default ./results)")
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
-                   help="local worker processes, one torch thread each (default: half the cores)")
+                   help="local worker processes (default: half the cores)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads per run (default 1); keep workers x threads <= cores, since "
+                        "oversubscribed torch threads make every small op slow. Changes float sum order: "
+                        "a run is bit-identical only to runs with the same thread count")
     p.add_argument("--launcher", choices=("local", "submitit"), default="local")
     p.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -598,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--slurm-partition", default=None)
     s.add_argument("--slurm-time-min", type=int, default=24 * 60, help="time limit of one job (minutes)")
     s.add_argument("--slurm-mem-gb", type=float, default=4)
-    s.add_argument("--slurm-cpus", type=int, default=1, help="cpus per job (the run uses one torch thread)")
+    s.add_argument("--slurm-cpus", type=int, default=None, help="cpus per job (default: --threads)")
     s.add_argument("--slurm-array-parallelism", type=int, default=256,
                    help="jobs of the array running at once")
     s.add_argument("--slurm-param", action="append", default=[], metavar="KEY=VALUE", type=parse_assignment,
@@ -621,10 +632,14 @@ def main(argv=None) -> int:
     name = args.name or file_data.get("name")
     if not name:
         raise SystemExit("experiment: give --name (or `name` in --file)")
+    if args.threads < 1 or args.workers < 1:
+        raise SystemExit(f"experiment: --threads and --workers must be >= 1, got --threads {args.threads} "
+                         f"--workers {args.workers}")
     try:
         runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
+    runs = [replace(r, threads=args.threads) for r in runs]
     if args.dry_run:
         for r in runs:
             state = "done" if is_done(r) else (f"at step {last_step(r.run_dir)}" if Path(r.run_dir).exists()
@@ -633,10 +648,14 @@ def main(argv=None) -> int:
         print(f"{len(runs)} runs")
         return 0
     if args.launcher == "local":
+        cores = os.cpu_count() or 1
+        if args.workers * args.threads > cores:
+            print(f"experiment: warning: {args.workers} workers x {args.threads} threads > {cores} cores; "
+                  "oversubscribed torch threads slow every run down", file=sys.stderr)
         executor = local_executor(args.workers)
     else:
         params = dict(timeout_min=args.slurm_time_min, mem_gb=args.slurm_mem_gb,
-                      cpus_per_task=args.slurm_cpus, slurm_partition=args.slurm_partition,
+                      cpus_per_task=args.slurm_cpus or args.threads, slurm_partition=args.slurm_partition,
                       slurm_array_parallelism=args.slurm_array_parallelism,
                       name=f"dsac-{name}")
         params.update({k: parse_value(v) for k, v in args.slurm_param})

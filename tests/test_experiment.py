@@ -218,6 +218,29 @@ def test_platform_line_names_what_decides_the_last_bits():
     assert all(kernel in line for kernel in kernels), (kernels, line)
 
 
+def test_threads_reach_the_agent_cli_and_bad_counts_are_refused(tmp_path):
+    cmd = [sys.executable, str(SCRIPT), "--name", "thr", "--results", str(tmp_path), "--algos", "dqn",
+           "--envs", "cartpole", "--total-steps", "300", "--checkpoint-every", "100", "--eval-episodes", "1",
+           "--no-progress", *TINY]
+    proc = subprocess.run([*cmd, "--workers", "1", "--threads", "2"], timeout=300, cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = tmp_path / "thr" / "cartpole" / "dqn" / "seed0"
+    launch = next(line for line in (run_dir / "run.log").read_text().splitlines() if line.startswith("--- "))
+    assert launch.endswith("--threads 2 --no-progress"), launch
+    assert "threads" not in json.loads((run_dir / "spec.json").read_text())  # per launch: run.log has it
+    assert (run_dir / "done.json").exists()
+    # More threads than cores in all: a warning (the finished run is skipped, nothing is retrained).
+    cores = os.cpu_count() or 1
+    proc = subprocess.run([*cmd, "--workers", "1", "--threads", str(cores + 1)], timeout=120, cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and "0 runs done, 1 skipped" in proc.stdout
+    assert f"1 workers x {cores + 1} threads > {cores} cores" in proc.stderr
+    for bad in (["--threads", "0"], ["--workers", "0"]):
+        proc = subprocess.run([*cmd, *bad], timeout=60, cwd=ROOT, capture_output=True, text=True)
+        assert proc.returncode != 0 and "--threads and --workers must be >= 1" in proc.stderr, bad
+
+
 def test_failed_run_is_reported_and_the_others_finish(tmp_path):
     cmd = [sys.executable, str(SCRIPT), "--name", "bad", "--results", str(tmp_path), "--algos", "dqn",
            "--envs", "cartpole", "pendulum", "--total-steps", "300", "--checkpoint-every", "100",
