@@ -81,6 +81,11 @@ class RunSpec:
         """What makes two specs the same run (the step budget may change between launches)."""
         return dict(algo=self.algo, env=self.env, seed=self.seed, overrides=self.overrides)
 
+    def record(self) -> dict:
+        """What spec.json holds: every field but `threads`, which each launch line of run.log names (a
+        re-launch rewrites spec.json, also of finished runs)."""
+        return {k: v for k, v in asdict(self).items() if k != "threads"}
+
 
 def parse_value(text: str):
     """A CLI value: JSON when it parses (numbers, true/false/null, lists), else the plain string."""
@@ -306,8 +311,9 @@ def platform_summary() -> str:
             f"{platform.system()} {platform.release()}")
 
 
-def _limit_threads(threads: int = 1) -> None:
-    """`threads` torch (and BLAS/OpenMP) threads, set before torch is imported."""
+def _set_threads(threads: int) -> None:
+    """`threads` torch (and BLAS/OpenMP) threads. Called by `run_one` before anything in the process imports
+    torch (this module does not at import), so the OpenMP/BLAS variables take effect too."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
     import torch
@@ -332,17 +338,12 @@ def _die_with_parent() -> None:
         pass
 
 
-def init_local_worker() -> None:
-    _die_with_parent()
-    _limit_threads()
-
-
 def run_one(spec: RunSpec) -> dict:
     """Train one run to `spec.total_steps` through the agent's CLI (resuming it), then mark it done."""
     import fcntl
     import importlib
 
-    _limit_threads(spec.threads)
+    _set_threads(spec.threads)
     run_dir = Path(spec.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -398,7 +399,7 @@ def local_executor(workers: int) -> cf.Executor:
     torch threads, `RunSpec.threads`), a fresh process per run (a run's global state never leaks into the
     next)."""
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=init_local_worker, max_tasks_per_child=1)
+                                  initializer=_die_with_parent, max_tasks_per_child=1)
 
 
 class SubmititExecutor:
@@ -513,9 +514,7 @@ def check_specs(runs: list[RunSpec]) -> None:
                          + "\n".join(conflicts))
     for spec in runs:
         Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
-        # Threads are per launch (each launch line in run.log names them), so spec.json leaves them out.
-        saved = {k: v for k, v in asdict(spec).items() if k != "threads"}
-        write_json(Path(spec.run_dir) / "spec.json", saved)
+        write_json(Path(spec.run_dir) / "spec.json", spec.record())
 
 
 def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = True) -> dict:
