@@ -96,7 +96,8 @@ class ReplayBuffer:
         if not self.discrete:
             action = np.asarray(action, dtype=np.float32)
             if action.shape != self.action_shape:
-                raise ValueError(f"ReplayBuffer.add: action shape {action.shape}, expected {self.action_shape}")
+                raise ValueError(f"ReplayBuffer.add: action shape {action.shape}, "
+                                 f"expected {self.action_shape}")
             if not np.isfinite(action).all():
                 raise ValueError(f"ReplayBuffer.add: non-finite value in action: {action}")
         i = self.pos

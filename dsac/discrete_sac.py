@@ -55,6 +55,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -112,7 +113,8 @@ class DiscreteSACConfig:
     max_grad_norm: float | None = None
     """Clip each network's gradient norm to this value; None disables clipping (the thesis does not clip)."""
     seed: int = 0
-    """Seed of the network initialisation, the policy samples, the warm-up actions, replay sampling and the env."""
+    """Seed of the network initialisation, the policy samples, the warm-up actions, replay sampling and the
+    env."""
     device: str = "cpu"
     """Torch device."""
 
@@ -135,12 +137,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -199,7 +202,7 @@ class EnsembleMLP(nn.Module):
         self.n = n
         widths = [in_dim, *hidden_sizes, out_dim]
         self.params = nn.ParameterList()
-        for a, b in zip(widths[:-1], widths[1:]):
+        for a, b in pairwise(widths):
             bound = 1.0 / math.sqrt(a)
             self.params.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))  # weight
             self.params.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))  # bias
@@ -233,7 +236,7 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         target_params, online_params = list(target.parameters()), list(online.parameters())
         if tau == 1.0:
-            for t, o in zip(target_params, online_params):
+            for t, o in zip(target_params, online_params, strict=True):
                 t.copy_(o)
         else:
             torch._foreach_lerp_(target_params, online_params, tau)
@@ -241,15 +244,16 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 
 def discrete_soft_value(probs: torch.Tensor, log_probs: torch.Tensor, q: torch.Tensor,
                         alpha: torch.Tensor | float) -> torch.Tensor:
-    """Soft value of Sec. 3.5 as an exact expectation: v(s) = sum_a pi(a|s) (min_k q_k(s, a) - alpha log pi(a|s)).
+    """Soft value of Sec. 3.5 as an exact expectation:
+    v(s) = sum_a pi(a|s) (min_k q_k(s, a) - alpha log pi(a|s)).
 
     probs, log_probs: (B, A) policy at s; q: (K, B, A) critics at s. Returns (B,).
     """
     return (probs * (q.min(dim=0).values - alpha * log_probs)).sum(dim=-1)
 
 
-def discrete_critic_loss(q: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, terminated: torch.Tensor,
-                         next_v: torch.Tensor, gamma: float) -> torch.Tensor:
+def discrete_critic_loss(q: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+                         terminated: torch.Tensor, next_v: torch.Tensor, gamma: float) -> torch.Tensor:
     """L_q of Algorithm 3.2 line 7, summed over critics: sum_k mean_i 1/2 (y_i - q_k(s_i, a_i))^2.
 
     q: (K, B, A) online critics at s; actions: (B,) int64; rewards, terminated: (B,);
@@ -273,7 +277,8 @@ def discrete_actor_loss(probs: torch.Tensor, log_probs: torch.Tensor, q: torch.T
 
 def discrete_temperature_loss(log_alpha: torch.Tensor, probs: torch.Tensor, log_probs: torch.Tensor,
                               target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H),
+    alpha = exp(log_alpha).
 
     probs, log_probs: (B, A), treated as constants. d L / d alpha = mean entropy - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -296,7 +301,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -502,7 +507,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -643,7 +649,8 @@ class DiscreteSAC:
             (cfg.alpha > 0 and math.isfinite(cfg.alpha), f"alpha must be > 0, got {cfg.alpha}"),
             (cfg.alpha_lr > 0, f"alpha_lr must be > 0, got {cfg.alpha_lr}"),
             (cfg.target_entropy is None or 0.0 <= cfg.target_entropy < max_entropy,
-             f"target_entropy must be in [0, log|A|) = [0, {max_entropy:.4g}) nats, got {cfg.target_entropy}"),
+             f"target_entropy must be in [0, log|A|) = [0, {max_entropy:.4g}) nats, "
+             f"got {cfg.target_entropy}"),
             (0.0 < cfg.target_entropy_ratio < 1.0,
              f"target_entropy_ratio must be in (0, 1), got {cfg.target_entropy_ratio}"),
             (sizes_ok(cfg.actor_hidden_sizes), f"actor_hidden_sizes must be positive widths, got "
@@ -676,7 +683,8 @@ class DiscreteSAC:
             if deterministic:
                 actions = logits.argmax(dim=1)
             else:
-                actions = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.generator).squeeze(1)
+                actions = torch.multinomial(torch.softmax(logits, dim=1), 1,
+                                            generator=self.generator).squeeze(1)
         actions = actions.cpu().numpy()
         return actions if batched else int(actions[0])
 
@@ -698,7 +706,10 @@ class DiscreteSAC:
         optimizer.step()
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.2 lines 6-13). Returns (critic loss, actor loss, entropy, mean q)."""
+        """One gradient step (Algorithm 3.2 lines 6-13).
+
+        Returns (critic loss, actor loss, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         alpha = self.temperature().detach()
@@ -724,8 +735,8 @@ class DiscreteSAC:
         self.n_updates += 1
         loss_q_value, loss_pi_value = loss_q.item(), loss_pi.item()
         if not (math.isfinite(loss_q_value) and math.isfinite(loss_pi_value)):
-            raise FloatingPointError(f"DiscreteSAC: non-finite loss (critic {loss_q_value}, actor {loss_pi_value}) "
-                                     f"at step {self.num_timesteps}")
+            raise FloatingPointError(f"DiscreteSAC: non-finite loss (critic {loss_q_value}, "
+                                     f"actor {loss_pi_value}) at step {self.num_timesteps}")
         entropy = -(probs * log_pi).sum(dim=1).mean().item()
         return loss_q_value, loss_pi_value, entropy, q.detach().mean().item()
 
@@ -752,12 +763,12 @@ class DiscreteSAC:
         at the first episode boundary after every `checkpoint_every` steps, and one at the end.
         """
         if total_steps < 0:
-            raise ValueError(f"DiscreteDiscreteSAC.learn: total_steps must be >= 0, got {total_steps}")
+            raise ValueError(f"DiscreteSAC.learn: total_steps must be >= 0, got {total_steps}")
         from tqdm.auto import tqdm
 
         cfg = self.config
-        logger = RunLogger(run_dir, asdict(cfg) | {"agent": "DiscreteSAC", "env": self.env_name}, self.METRICS,
-                           self.num_timesteps) if run_dir else None
+        logger = RunLogger(run_dir, asdict(cfg) | {"agent": "DiscreteSAC", "env": self.env_name},
+                           self.METRICS, self.num_timesteps) if run_dir else None
         end = self.num_timesteps + total_steps
         next_checkpoint = (self.num_timesteps // checkpoint_every + 1) * checkpoint_every
         bar = tqdm(total=total_steps, disable=not progress_bar, unit="step", dynamic_ncols=True)
@@ -804,8 +815,8 @@ class DiscreteSAC:
                     last_log_time, last_log_step = now, t
                     if logger:
                         means = [float(v) for v in np.mean(stats, axis=0)] if stats else [""] * 4
-                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha, means[2],
-                                        means[3], sps, self.num_episodes])
+                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha,
+                                        means[2], means[3], sps, self.num_episodes])
                     stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)
@@ -876,10 +887,12 @@ class DiscreteSAC:
         """
         state = torch.load(path, weights_only=True)
         if state.get("agent") != "DiscreteSAC":
-            raise ValueError(f"DiscreteDiscreteSAC.load: {path} holds a {state.get('agent')!r} checkpoint, not DiscreteSAC")
+            raise ValueError(f"DiscreteSAC.load: {path} holds a {state.get('agent')!r} checkpoint, "
+                             "not DiscreteSAC")
         env = env if env is not None else state["env_name"]
         if env is None:
-            raise ValueError("DiscreteDiscreteSAC.load: the checkpoint's env cannot be rebuilt by name; pass env=")
+            raise ValueError("DiscreteSAC.load: the checkpoint's env cannot be rebuilt by name; "
+                             "pass env=")
         agent = cls(env, **state["config"])
         for name, module in agent._modules().items():
             module.load_state_dict(state["modules"][name])

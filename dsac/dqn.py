@@ -49,6 +49,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -107,7 +108,9 @@ class DQNConfig:
 # relative). Explicit overrides win over a preset.
 PRESETS: dict[str, dict] = {
     "cartpole": dict(target_update_interval=100),
-    "cruisecontrol": dict(target_update_interval=2000, exploration_steps=20_000, hidden_sizes=(512, 512, 512)),
+    "cruisecontrol": dict(
+        target_update_interval=2000, exploration_steps=20_000, hidden_sizes=(512, 512, 512)
+    ),
     "lanekeeping-relative": dict(
         target_update_interval=50, exploration_steps=40_000, hidden_sizes=(512, 512, 512)
     ),
@@ -120,12 +123,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -193,7 +197,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -386,7 +390,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -552,7 +557,8 @@ class DQN:
         actions = self._greedy(arr, self.q_net)
         if not deterministic:
             explore = self.rng.random(len(actions)) < self.epsilon
-            actions = np.where(explore, self.rng.integers(self.env.action_space.n, size=len(actions)), actions)
+            actions = np.where(explore, self.rng.integers(self.env.action_space.n, size=len(actions)),
+                               actions)
         return actions if batched else int(actions[0])
 
     def _q_one(self, obs: np.ndarray, net: MLP) -> np.ndarray:
@@ -699,7 +705,8 @@ class DQN:
                     sps = (t - last_log_step) / max(now - last_log_time, 1e-9)
                     last_log_time, last_log_step = now, t
                     if logger:
-                        logger.metrics([t, self._elapsed + now - start, float(np.mean(losses)) if losses else "",
+                        logger.metrics([t, self._elapsed + now - start,
+                                        float(np.mean(losses)) if losses else "",
                                         float(np.mean(q_means)) if q_means else "", self.epsilon, sps,
                                         self.num_episodes])
                     losses.clear()

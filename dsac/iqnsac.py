@@ -1,4 +1,4 @@
-"""IQNSAC: implicit quantile network soft actor-critic, for Box (IQNSAC) and Discrete (DiscreteIQNSAC) actions.
+"""IQNSAC: implicit quantile network soft actor-critic for Box (IQNSAC) and Discrete (DiscreteIQNSAC) actions.
 
 Thesis Sec. 3.6, Algorithm 3.4, in the "v from q" form the thesis used for its results (Sec. 4.1,
 implementation note 3). The critic is an implicit quantile network (note 1, a Hadamard product):
@@ -78,6 +78,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -115,7 +116,8 @@ class IQNSACConfig:
     tau: float = 0.005
     """Polyak coefficient of the critic target (thesis `tau`); 1 = hard copy."""
     tau_pi: float = 0.005
-    """Polyak coefficient of the slow policy copy that samples a'' for the target (thesis `tau_pi`); 1 = none."""
+    """Polyak coefficient of the slow policy copy that samples a'' for the target (thesis `tau_pi`);
+    1 = none."""
     alpha: float = 1.0
     """Initial (or, with learn_alpha=False, fixed) entropy temperature (thesis `alpha`)."""
     learn_alpha: bool = True
@@ -151,7 +153,8 @@ class IQNSACConfig:
     actor_taus: str = "midpoints"
     """Fractions of the actor loss: 'midpoints' (Algorithm 3.4 line 11) or 'sampled' (K taus ~ U(0, 1))."""
     tau_sampling: str = "batch"
-    """'batch': one set of taus, tau' per minibatch (Algorithm 3.4 line 8); 'transition': one per transition."""
+    """'batch': one set of taus, tau' per minibatch (Algorithm 3.4 line 8);
+    'transition': one per transition."""
     max_grad_norm: float | None = None
     """Clip each network's gradient norm to this value; None disables clipping (the thesis does not clip)."""
     precision: str = "fp32"
@@ -211,7 +214,8 @@ class DiscreteIQNSACConfig:
     state_hidden_sizes: tuple[int, ...] = (128,)
     """Hidden ReLU widths of q_s before its Linear(., E) output; may be empty (thesis `q_states_net`)."""
     final_hidden_sizes: tuple[int, ...] = ()
-    """Hidden ReLU widths of q_c between the product and the |A| outputs; may be empty (thesis `q_final_net`)."""
+    """Hidden ReLU widths of q_c between the product and the |A| outputs; may be empty
+    (thesis `q_final_net`)."""
     kappa: float = 1.0
     """Huber threshold of the quantile Huber loss; 0: plain quantile regression loss."""
     n_critics: int = 1
@@ -219,13 +223,15 @@ class DiscreteIQNSACConfig:
     critic_rule: str = "single"
     """How several critics combine: 'single', 'min_mean' or 'truncate:k' (drop the top k atoms per critic)."""
     discrete_target: str = "mixture"
-    """'mixture': weight the target atoms of every a'' by pi(a'' | s'); 'sample': one a'' ~ pi (the thesis)."""
+    """'mixture': weight the target atoms of every a'' by pi(a'' | s'); 'sample': one a'' ~ pi
+    (the thesis)."""
     risk: str = "neutral"
     """Distortion of the actor's fractions: 'neutral', 'cvar:eta', 'wang:eta', 'cpw:eta' or 'pow:eta'."""
     actor_taus: str = "midpoints"
     """Fractions of the actor loss: 'midpoints' (Algorithm 3.4 line 11) or 'sampled' (K taus ~ U(0, 1))."""
     tau_sampling: str = "batch"
-    """'batch': one set of taus, tau' per minibatch (Algorithm 3.4 line 8); 'transition': one per transition."""
+    """'batch': one set of taus, tau' per minibatch (Algorithm 3.4 line 8);
+    'transition': one per transition."""
     max_grad_norm: float | None = None
     """Clip each network's gradient norm to this value; None disables clipping (the thesis does not clip)."""
     precision: str = "fp32"
@@ -270,10 +276,11 @@ DISCRETE_PRESETS: dict[str, dict] = {
                           alpha_lr=1e-4, tau=0.005, tau_pi=0.005, actor_hidden_sizes=(128, 128),
                           num_tau_samples=10, num_tau_prime_samples=10, num_quantile_samples=10,
                           embedding_dim=512, state_hidden_sizes=(512,), final_hidden_sizes=(512,)),
-    "lanekeeping-relative": dict(target_update_interval=4, target_entropy=0.5, alpha=1.0, learning_rate=1.5e-4,
-                                 alpha_lr=1e-4, tau=0.005, tau_pi=0.005, actor_hidden_sizes=(128, 128),
-                                 num_tau_samples=10, num_tau_prime_samples=10, num_quantile_samples=10,
-                                 embedding_dim=512, state_hidden_sizes=(512, 512), final_hidden_sizes=(512, 512)),
+    "lanekeeping-relative": dict(target_update_interval=4, target_entropy=0.5, alpha=1.0,
+                                 learning_rate=1.5e-4, alpha_lr=1e-4, tau=0.005, tau_pi=0.005,
+                                 actor_hidden_sizes=(128, 128), num_tau_samples=10, num_tau_prime_samples=10,
+                                 num_quantile_samples=10, embedding_dim=512, state_hidden_sizes=(512, 512),
+                                 final_hidden_sizes=(512, 512)),
 }
 
 # Thesis Table A.20, "lower capacity" Discrete IQNSAC on lane keeping relative: not tied to an alias,
@@ -297,12 +304,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -361,7 +369,7 @@ class EnsembleMLP(nn.Module):
         self.n = n
         widths = [in_dim, *hidden_sizes, out_dim]
         self.params = nn.ParameterList()
-        for a, b in zip(widths[:-1], widths[1:]):
+        for a, b in pairwise(widths):
             bound = 1.0 / math.sqrt(a)
             self.params.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))  # weight
             self.params.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))  # bias
@@ -462,7 +470,7 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         target_params, online_params = list(target.parameters()), list(online.parameters())
         if tau == 1.0:
-            for t, o in zip(target_params, online_params):
+            for t, o in zip(target_params, online_params, strict=True):
                 t.copy_(o)
         else:
             torch._foreach_lerp_(target_params, online_params, tau)
@@ -485,7 +493,8 @@ def squashed_gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: tor
 
 # Copied from dsac.sac.temperature_loss
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H),
+    alpha = exp(log_alpha).
 
     log_prob: (B,), treated as a constant. d L / d alpha = (entropy estimate) - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -504,7 +513,8 @@ class _QuantileHuber(torch.autograd.Function):
     """sum_bij rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward (few big tensor ops).
 
     With g = clip(delta / kappa, -1, 1) (kappa > 0) or sign(delta) (kappa = 0), L_kappa(delta) / kappa equals
-    g (delta - kappa g / 2) and its derivative in delta is g, so d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
+    g (delta - kappa g / 2) and its derivative in delta is g, so
+    d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
     """
 
     @staticmethod
@@ -543,7 +553,8 @@ def quantile_huber_loss(
         )
     if tuple(taus.shape) not in ((n,), (b, n)):
         raise ValueError(
-            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, got shape {tuple(taus.shape)}"
+            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, "
+            f"got shape {tuple(taus.shape)}"
         )
     if not kappa >= 0:
         raise ValueError(f"quantile_huber_loss: kappa must be >= 0, got {kappa}")
@@ -570,7 +581,8 @@ def distortion_wang(tau: torch.Tensor, eta: float) -> torch.Tensor:
 
 # Copied from dsac.iqn.distortion_cpw
 def distortion_cpw(tau: torch.Tensor, eta: float) -> torch.Tensor:
-    """CPW(eta): beta(tau) = tau^eta / (tau^eta + (1 - tau)^eta)^(1/eta) (Tversky-Kahneman; paper eta=0.71)."""
+    """CPW(eta): beta(tau) = tau^eta / (tau^eta + (1 - tau)^eta)^(1/eta)
+    (Tversky-Kahneman; paper eta=0.71)."""
     a, b = tau.pow(eta), (1.0 - tau).pow(eta)
     return a / (a + b).pow(1.0 / eta)
 
@@ -599,8 +611,8 @@ def parse_risk(risk: str) -> tuple[str, float]:
              "pow": math.isfinite(eta)}
     if name not in DISTORTIONS or not valid[name]:
         raise ValueError(
-            f"risk must be 'neutral', 'cvar:eta' (0 < eta <= 1), 'wang:eta', 'cpw:eta' (eta >= 0.28, monotone) "
-            f"or 'pow:eta' (eta finite), got {risk!r}"
+            f"risk must be 'neutral', 'cvar:eta' (0 < eta <= 1), 'wang:eta', "
+            f"'cpw:eta' (eta >= 0.28, monotone) or 'pow:eta' (eta finite), got {risk!r}"
         )
     return name, eta
 
@@ -619,7 +631,8 @@ def distort(taus: torch.Tensor, risk: str) -> torch.Tensor:
 
 # Copied from dsac.qrsac.parse_critic_rule
 def parse_critic_rule(rule: str) -> tuple[str, int]:
-    """'single' -> ('single', 0), 'min_mean' -> ('min_mean', 0), 'truncate:k' -> ('truncate', k); else ValueError."""
+    """'single' -> ('single', 0), 'min_mean' -> ('min_mean', 0), 'truncate:k' -> ('truncate', k);
+    else ValueError."""
     if rule in ("single", "min_mean"):
         return rule, 0
     if isinstance(rule, str) and rule.startswith("truncate:"):
@@ -650,7 +663,8 @@ def combine_target_atoms(atoms: torch.Tensor, rule: str, k: int = 0) -> torch.Te
     if rule == "truncate":
         n, m = atoms.shape[0], atoms.shape[-1]
         if not 0 <= k < m:
-            raise ValueError(f"combine_target_atoms: truncate:k needs 0 <= k < {m} atoms per critic, got k={k}")
+            raise ValueError(f"combine_target_atoms: truncate:k needs 0 <= k < {m} atoms per critic, "
+                             f"got k={k}")
         pooled = atoms.movedim(0, -2).reshape(*atoms.shape[1:-1], n * m)  # (*batch, K M)
         return pooled.sort(dim=-1).values[..., : n * (m - k)]
     raise ValueError(f"combine_target_atoms: unknown rule {rule!r}")
@@ -669,7 +683,8 @@ def critic_mean(q_mean: torch.Tensor, rule: str) -> torch.Tensor:
 
 # Copied from dsac.qrsac.quantile_soft_target
 def quantile_soft_target(rewards: torch.Tensor, terminated: torch.Tensor, next_atoms: torch.Tensor,
-                         next_log_prob: torch.Tensor, alpha: torch.Tensor | float, gamma: float) -> torch.Tensor:
+                         next_log_prob: torch.Tensor, alpha: torch.Tensor | float,
+                         gamma: float) -> torch.Tensor:
     """Target atoms of Algorithm 3.3 line 8, "v from q" (note 3): r + gamma (1 - d) (z_j - alpha log pi).
 
     rewards, terminated: (B,); next_atoms: (B, M) continuous, or (B, A, M) atoms per next action a'';
@@ -691,7 +706,8 @@ def quantile_critic_loss(current: torch.Tensor, target: torch.Tensor, taus: torc
     """
     n_critics, b, n = current.shape
     flat_target = target.detach().unsqueeze(0).expand(n_critics, *target.shape).reshape(n_critics * b, -1)
-    flat_taus = taus if taus.dim() == 1 else taus.unsqueeze(0).expand(n_critics, b, n).reshape(n_critics * b, n)
+    flat_taus = (taus if taus.dim() == 1
+                 else taus.unsqueeze(0).expand(n_critics, b, n).reshape(n_critics * b, n))
     return n_critics * quantile_huber_loss(current.reshape(n_critics * b, n), flat_target, flat_taus, kappa)
 
 
@@ -699,7 +715,8 @@ def quantile_critic_loss(current: torch.Tensor, target: torch.Tensor, taus: torc
 class _WeightedQuantileHuber(torch.autograd.Function):
     """sum_bij w_bj rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward, as `_QuantileHuber`.
 
-    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g, g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
+    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g,
+    g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
     """
 
     @staticmethod
@@ -720,7 +737,8 @@ class _WeightedQuantileHuber(torch.autograd.Function):
 # Copied from dsac.qrsac.weighted_quantile_huber_loss
 def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
                                  taus: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
-    """Quantile Huber loss against weighted target atoms: mean_b sum_i sum_j w_bj rho^kappa_{tau_i}(delta_bij).
+    """Quantile Huber loss against weighted target atoms:
+    mean_b sum_i sum_j w_bj rho^kappa_{tau_i}(delta_bij).
 
     current: (B, N) at fractions taus (N,) or (B, N); target, weights: (B, M), constants, each row of
     weights summing to 1 (weights 1/M give `quantile_huber_loss`). delta_bij = target_bj - current_bi.
@@ -785,7 +803,8 @@ def discrete_actor_loss(probs: torch.Tensor, log_probs: torch.Tensor, q: torch.T
 # Copied from dsac.discrete_sac.discrete_temperature_loss
 def discrete_temperature_loss(log_alpha: torch.Tensor, probs: torch.Tensor, log_probs: torch.Tensor,
                               target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H),
+    alpha = exp(log_alpha).
 
     probs, log_probs: (B, A), treated as constants. d L / d alpha = mean entropy - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -834,7 +853,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -1040,7 +1059,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -1326,8 +1346,8 @@ class _SoftAgent:
                     last_log_time, last_log_step = now, t
                     if logger:
                         means = [float(v) for v in np.mean(stats, axis=0)] if stats else [""] * 4
-                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha, means[2],
-                                        means[3], sps, self.num_episodes])
+                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha,
+                                        means[2], means[3], sps, self.num_episodes])
                     stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)
@@ -1432,7 +1452,8 @@ class _GaussianPolicy:
             raise ValueError(f"{name}: needs a flat Box action space, got {space}")
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError(f"{name}: needs finite Box action bounds to squash into, got low={space.low}, "
-                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or RescaleAction")
+                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or "
+                             "RescaleAction")
         if not (space.high > space.low).all():
             raise ValueError(f"{name}: needs Box action bounds with high > low, got low={space.low}, "
                              f"high={space.high}")
@@ -1454,7 +1475,8 @@ class _GaussianPolicy:
 
     def _make_buffer(self) -> ReplayBuffer:
         return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape,
-                            action_shape=self.env.action_space.shape, seed=self.config.seed, device=self.device)
+                            action_shape=self.env.action_space.shape, seed=self.config.seed,
+                            device=self.device)
 
     def _policy(self, actor: nn.Module, obs: torch.Tensor, deterministic: bool = False,
                 with_log_prob: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -1504,18 +1526,19 @@ class _SoftmaxPolicy:
             raise ValueError(f"{name}: needs at least 2 discrete actions, got {space}")
         cfg = self.config
         if not (math.isfinite(cfg.target_entropy) and 0.0 <= cfg.target_entropy < math.log(int(space.n))):
-            raise ValueError(f"{name}: target_entropy must be in [0, log |A|) = [0, {math.log(int(space.n)):.4g}) "
-                             f"nats, got {cfg.target_entropy}")
+            raise ValueError(f"{name}: target_entropy must be in [0, log |A|) = "
+                             f"[0, {math.log(int(space.n)):.4g}) nats, got {cfg.target_entropy}")
         if cfg.discrete_target not in ("mixture", "sample"):
-            raise ValueError(f"{name}: discrete_target must be 'mixture' or 'sample', got {cfg.discrete_target!r}")
+            raise ValueError(f"{name}: discrete_target must be 'mixture' or 'sample', "
+                             f"got {cfg.discrete_target!r}")
 
     def _setup_actions(self) -> None:
         self.n_actions = int(self.env.action_space.n)
         self.target_entropy = float(self.config.target_entropy)
 
     def _make_buffer(self) -> ReplayBuffer:
-        return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape, n_actions=self.n_actions,
-                            seed=self.config.seed, device=self.device)
+        return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape,
+                            n_actions=self.n_actions, seed=self.config.seed, device=self.device)
 
     def _sample(self, probs: torch.Tensor) -> torch.Tensor:
         """One action per row of probs (B, A), drawn with the agent's generator: (B,) int64."""
@@ -1561,8 +1584,8 @@ class _ImplicitCritic:
                                                 f"{cfg.final_hidden_sizes}"),
             (cfg.actor_taus in ("midpoints", "sampled"), f"actor_taus must be 'midpoints' or 'sampled', got "
                                                          f"{cfg.actor_taus!r}"),
-            (cfg.tau_sampling in ("batch", "transition"), f"tau_sampling must be 'batch' or 'transition', got "
-                                                          f"{cfg.tau_sampling!r}"),
+            (cfg.tau_sampling in ("batch", "transition"),
+             f"tau_sampling must be 'batch' or 'transition', got {cfg.tau_sampling!r}"),
         ]
         try:
             parse_risk(cfg.risk)
@@ -1611,16 +1634,22 @@ class IQNSAC(_ImplicitCritic, _GaussianPolicy, _SoftAgent):
         self.critic = self._make_critic(self.obs_dim + self.act_dim, 1)
 
     def quantiles(self, obs, actions, taus) -> torch.Tensor:
-        """q(s, a, tau) of every critic: (K, B, T) for obs (B, obs_dim), env actions (B, d), taus (B or 1, T)."""
+        """q(s, a, tau) of every critic: (K, B, T) for obs (B, obs_dim), env actions (B, d),
+        taus (B or 1, T)."""
         with torch.no_grad():
-            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(-1, self.obs_dim)
-            a = torch.as_tensor(np.asarray(actions, dtype=np.float32), device=self.device).reshape(-1, self.act_dim)
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32),
+                                device=self.device).reshape(-1, self.obs_dim)
+            a = torch.as_tensor(np.asarray(actions, dtype=np.float32),
+                                device=self.device).reshape(-1, self.act_dim)
             t = torch.as_tensor(taus, dtype=torch.float32, device=self.device)
             t = t.reshape(-1, t.shape[-1])
             return self.critic(torch.cat([x, self._env_actions_to_unit(a)], dim=-1), t).squeeze(-1)
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.4 lines 6-16). Returns (critic loss, actor loss, entropy, mean q)."""
+        """One gradient step (Algorithm 3.4 lines 6-16).
+
+        Returns (critic loss, actor loss, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         obs, next_obs = batch.obs, batch.next_obs
@@ -1660,7 +1689,10 @@ class IQNSAC(_ImplicitCritic, _GaussianPolicy, _SoftAgent):
 
 
 class DiscreteIQNSAC(_ImplicitCritic, _SoftmaxPolicy, _SoftAgent):
-    """Discrete IQNSAC agent (thesis Sec. 3.6). `DiscreteIQNSAC(env, **overrides)`; see `DiscreteIQNSACConfig`."""
+    """Discrete IQNSAC agent (thesis Sec. 3.6).
+
+    `DiscreteIQNSAC(env, **overrides)`; see `DiscreteIQNSACConfig`.
+    """
 
     NAME = "DiscreteIQNSAC"
     CONFIG = DiscreteIQNSACConfig
@@ -1678,14 +1710,19 @@ class DiscreteIQNSAC(_ImplicitCritic, _SoftmaxPolicy, _SoftAgent):
         return out.float().permute(0, 1, 3, 2)
 
     def quantiles(self, obs, taus) -> torch.Tensor:
-        """q(s, ., tau) of every critic: (K, B, A, T) for obs (B, obs_dim) and taus (B, T), without gradient."""
+        """q(s, ., tau) of every critic: (K, B, A, T) for obs (B, obs_dim) and taus (B, T),
+        without gradient."""
         with torch.no_grad():
-            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(-1, self.obs_dim)
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32),
+                                device=self.device).reshape(-1, self.obs_dim)
             t = torch.as_tensor(taus, dtype=torch.float32, device=self.device)
             return self._critic(self.critic, x, t.reshape(-1, t.shape[-1]))
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.4 with Algorithm 3.2 lines 8-9). Returns (L_q, L_pi, entropy, mean q)."""
+        """One gradient step (Algorithm 3.4 with Algorithm 3.2 lines 8-9).
+
+        Returns (L_q, L_pi, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         obs, next_obs = batch.obs, batch.next_obs
@@ -1696,8 +1733,9 @@ class DiscreteIQNSAC(_ImplicitCritic, _SoftmaxPolicy, _SoftAgent):
         log_probs = torch.log_softmax(logits, dim=-1)
         probs = log_probs.exp()
         if self.alpha_optimizer is not None:  # Algorithm 3.2 line 9
-            self._step(self.alpha_optimizer, discrete_temperature_loss(self.temperature.log_alpha, probs, log_probs,
-                                                                       self.target_entropy), self.temperature)
+            self._step(self.alpha_optimizer,
+                       discrete_temperature_loss(self.temperature.log_alpha, probs, log_probs,
+                                                 self.target_entropy), self.temperature)
         taus = self._sample_taus(b, cfg.num_tau_samples)  # (1 or B, N)
         taus_next = self._sample_taus(b, cfg.num_tau_prime_samples)  # (1 or B, N')
         slow_actor = self.actor_target if self.actor_target is not None else self.actor
@@ -1714,7 +1752,8 @@ class DiscreteIQNSAC(_ImplicitCritic, _SoftmaxPolicy, _SoftAgent):
         z_all = self._critic(self.critic, obs, taus)  # (K, B, A, N)
         index = batch.actions.view(1, b, 1, 1).expand(z_all.shape[0], b, 1, cfg.num_tau_samples)
         z = z_all.gather(2, index).squeeze(2)  # (K, B, N) at the same taus
-        loss_q = discrete_quantile_critic_loss(z, target, next_probs, self._loss_taus(taus), cfg.kappa, sampled)
+        loss_q = discrete_quantile_critic_loss(z, target, next_probs, self._loss_taus(taus), cfg.kappa,
+                                               sampled)
         self._step(self.critic_optimizer, loss_q, self.critic)
         with torch.no_grad():  # q_beta(s, .) of the updated critics
             # (B, A)
@@ -1741,8 +1780,8 @@ def agent_for(env_name: str):
         space = env.action_space
     finally:
         env.close()
-    kind = "Discrete" if isinstance(space, gym.spaces.Discrete) else "Box" if isinstance(space, gym.spaces.Box) \
-        else None
+    kind = "Discrete" if isinstance(space, gym.spaces.Discrete) \
+        else "Box" if isinstance(space, gym.spaces.Box) else None
     if kind is None:
         raise ValueError(f"iqnsac: no agent for the action space {space} of {env_name!r}")
     return VARIANTS[kind]

@@ -53,6 +53,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -72,7 +73,8 @@ class QRDQNConfig:
     learning_rate: float = 2.5e-4
     """Adam step size (SB3 `learning_rate`, thesis `lr`)."""
     adam_eps: float | None = None
-    """Adam's epsilon; None: 0.01 / batch_size (the QR-DQN and IQN papers' 0.01 / 32 at batch 32; sb3-contrib)."""
+    """Adam's epsilon; None: 0.01 / batch_size (the QR-DQN and IQN papers' 0.01 / 32 at batch 32;
+    sb3-contrib)."""
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
@@ -102,7 +104,8 @@ class QRDQNConfig:
     max_grad_norm: float | None = None
     """Clip the gradient norm to this value; None disables clipping (the thesis does not clip)."""
     double_q: bool = False
-    """a* from the online network's mean (double Q-learning); False: the target network's (Alg. 2.1 line 6)."""
+    """a* from the online network's mean (double Q-learning); False: the target network's
+    (Alg. 2.1 line 6)."""
     act_with_target: bool = False
     """Act greedily w.r.t. the target network, as Algorithm 2.1 line 3 writes; False: online network."""
     seed: int = 0
@@ -129,12 +132,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -147,7 +151,8 @@ class _QuantileHuber(torch.autograd.Function):
     """sum_bij rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward (few big tensor ops).
 
     With g = clip(delta / kappa, -1, 1) (kappa > 0) or sign(delta) (kappa = 0), L_kappa(delta) / kappa equals
-    g (delta - kappa g / 2) and its derivative in delta is g, so d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
+    g (delta - kappa g / 2) and its derivative in delta is g, so
+    d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
     """
 
     @staticmethod
@@ -185,7 +190,8 @@ def quantile_huber_loss(
         )
     if tuple(taus.shape) not in ((n,), (b, n)):
         raise ValueError(
-            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, got shape {tuple(taus.shape)}"
+            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, "
+            f"got shape {tuple(taus.shape)}"
         )
     if not kappa >= 0:
         raise ValueError(f"quantile_huber_loss: kappa must be >= 0, got {kappa}")
@@ -241,7 +247,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -447,7 +453,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -720,7 +727,8 @@ class QRDQN:
                     sps = (t - last_log_step) / max(now - last_log_time, 1e-9)
                     last_log_time, last_log_step = now, t
                     if logger:
-                        logger.metrics([t, self._elapsed + now - start, float(np.mean(losses)) if losses else "",
+                        logger.metrics([t, self._elapsed + now - start,
+                                        float(np.mean(losses)) if losses else "",
                                         float(np.mean(q_means)) if q_means else "", self.epsilon, sps,
                                         self.num_episodes])
                     losses.clear()

@@ -83,6 +83,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -120,7 +121,8 @@ class QRSACConfig:
     tau: float = 0.005
     """Polyak coefficient of the critic target (thesis `tau`); 1 = hard copy."""
     tau_pi: float = 0.005
-    """Polyak coefficient of the slow policy copy that samples a'' for the target (thesis `tau_pi`); 1 = none."""
+    """Polyak coefficient of the slow policy copy that samples a'' for the target (thesis `tau_pi`);
+    1 = none."""
     alpha: float = 1.0
     """Initial (or, with learn_alpha=False, fixed) entropy temperature (thesis `alpha`)."""
     learn_alpha: bool = True
@@ -146,7 +148,8 @@ class QRSACConfig:
     precision: str = "fp32"
     """Arithmetic of the updates: 'fp32' or 'bf16' (autocast, fp32 master weights and losses)."""
     seed: int = 0
-    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the env."""
+    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the
+    env."""
     device: str = "cpu"
     """Torch device."""
 
@@ -198,13 +201,15 @@ class DiscreteQRSACConfig:
     critic_rule: str = "single"
     """How several critics combine: 'single', 'min_mean' or 'truncate:k' (drop the top k atoms per critic)."""
     discrete_target: str = "mixture"
-    """'mixture': weight the target atoms of every a'' by pi(a'' | s'); 'sample': one a'' ~ pi (the thesis)."""
+    """'mixture': weight the target atoms of every a'' by pi(a'' | s'); 'sample': one a'' ~ pi
+    (the thesis)."""
     max_grad_norm: float | None = None
     """Clip each network's gradient norm to this value; None disables clipping (the thesis does not clip)."""
     precision: str = "fp32"
     """Arithmetic of the updates: 'fp32' or 'bf16' (autocast, fp32 master weights and losses)."""
     seed: int = 0
-    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the env."""
+    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the
+    env."""
     device: str = "cpu"
     """Torch device."""
 
@@ -235,9 +240,10 @@ DISCRETE_PRESETS: dict[str, dict] = {
     "cruisecontrol": dict(target_update_interval=4, target_entropy=0.5, alpha=1.0, learning_rate=1.5e-4,
                           alpha_lr=1e-4, tau=0.005, tau_pi=0.005, actor_hidden_sizes=(128, 128),
                           critic_hidden_sizes=(512, 512, 512), n_quantiles=25),
-    "lanekeeping-relative": dict(target_update_interval=4, target_entropy=0.5, alpha=1.0, learning_rate=1.5e-4,
-                                 alpha_lr=1e-4, tau=0.005, tau_pi=0.005, actor_hidden_sizes=(128, 128),
-                                 critic_hidden_sizes=(512, 512, 512, 512, 512), n_quantiles=25),
+    "lanekeeping-relative": dict(target_update_interval=4, target_entropy=0.5, alpha=1.0,
+                                 learning_rate=1.5e-4, alpha_lr=1e-4, tau=0.005, tau_pi=0.005,
+                                 actor_hidden_sizes=(128, 128), critic_hidden_sizes=(512, 512, 512, 512, 512),
+                                 n_quantiles=25),
 }
 
 # Thesis Table A.19, "lower capacity" Discrete QRSAC on lane keeping relative: not tied to an alias, apply
@@ -260,12 +266,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -324,7 +331,7 @@ class EnsembleMLP(nn.Module):
         self.n = n
         widths = [in_dim, *hidden_sizes, out_dim]
         self.params = nn.ParameterList()
-        for a, b in zip(widths[:-1], widths[1:]):
+        for a, b in pairwise(widths):
             bound = 1.0 / math.sqrt(a)
             self.params.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))  # weight
             self.params.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))  # bias
@@ -376,7 +383,7 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         target_params, online_params = list(target.parameters()), list(online.parameters())
         if tau == 1.0:
-            for t, o in zip(target_params, online_params):
+            for t, o in zip(target_params, online_params, strict=True):
                 t.copy_(o)
         else:
             torch._foreach_lerp_(target_params, online_params, tau)
@@ -399,7 +406,8 @@ def squashed_gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: tor
 
 # Copied from dsac.sac.temperature_loss
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H),
+    alpha = exp(log_alpha).
 
     log_prob: (B,), treated as a constant. d L / d alpha = (entropy estimate) - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -418,7 +426,8 @@ class _QuantileHuber(torch.autograd.Function):
     """sum_bij rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward (few big tensor ops).
 
     With g = clip(delta / kappa, -1, 1) (kappa > 0) or sign(delta) (kappa = 0), L_kappa(delta) / kappa equals
-    g (delta - kappa g / 2) and its derivative in delta is g, so d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
+    g (delta - kappa g / 2) and its derivative in delta is g, so
+    d/d current_bi = -sum_j |tau_i - 1{delta < 0}| g.
     """
 
     @staticmethod
@@ -457,7 +466,8 @@ def quantile_huber_loss(
         )
     if tuple(taus.shape) not in ((n,), (b, n)):
         raise ValueError(
-            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, got shape {tuple(taus.shape)}"
+            f"quantile_huber_loss: taus must be ({n},) or ({b}, {n}) like current, "
+            f"got shape {tuple(taus.shape)}"
         )
     if not kappa >= 0:
         raise ValueError(f"quantile_huber_loss: kappa must be >= 0, got {kappa}")
@@ -471,7 +481,8 @@ def quantile_huber_loss(
 
 
 def parse_critic_rule(rule: str) -> tuple[str, int]:
-    """'single' -> ('single', 0), 'min_mean' -> ('min_mean', 0), 'truncate:k' -> ('truncate', k); else ValueError."""
+    """'single' -> ('single', 0), 'min_mean' -> ('min_mean', 0), 'truncate:k' -> ('truncate', k);
+    else ValueError."""
     if rule in ("single", "min_mean"):
         return rule, 0
     if isinstance(rule, str) and rule.startswith("truncate:"):
@@ -501,7 +512,8 @@ def combine_target_atoms(atoms: torch.Tensor, rule: str, k: int = 0) -> torch.Te
     if rule == "truncate":
         n, m = atoms.shape[0], atoms.shape[-1]
         if not 0 <= k < m:
-            raise ValueError(f"combine_target_atoms: truncate:k needs 0 <= k < {m} atoms per critic, got k={k}")
+            raise ValueError(f"combine_target_atoms: truncate:k needs 0 <= k < {m} atoms per critic, "
+                             f"got k={k}")
         pooled = atoms.movedim(0, -2).reshape(*atoms.shape[1:-1], n * m)  # (*batch, K M)
         return pooled.sort(dim=-1).values[..., : n * (m - k)]
     raise ValueError(f"combine_target_atoms: unknown rule {rule!r}")
@@ -518,7 +530,8 @@ def critic_mean(q_mean: torch.Tensor, rule: str) -> torch.Tensor:
 
 
 def quantile_soft_target(rewards: torch.Tensor, terminated: torch.Tensor, next_atoms: torch.Tensor,
-                         next_log_prob: torch.Tensor, alpha: torch.Tensor | float, gamma: float) -> torch.Tensor:
+                         next_log_prob: torch.Tensor, alpha: torch.Tensor | float,
+                         gamma: float) -> torch.Tensor:
     """Target atoms of Algorithm 3.3 line 8, "v from q" (note 3): r + gamma (1 - d) (z_j - alpha log pi).
 
     rewards, terminated: (B,); next_atoms: (B, M) continuous, or (B, A, M) atoms per next action a'';
@@ -539,14 +552,16 @@ def quantile_critic_loss(current: torch.Tensor, target: torch.Tensor, taus: torc
     """
     n_critics, b, n = current.shape
     flat_target = target.detach().unsqueeze(0).expand(n_critics, *target.shape).reshape(n_critics * b, -1)
-    flat_taus = taus if taus.dim() == 1 else taus.unsqueeze(0).expand(n_critics, b, n).reshape(n_critics * b, n)
+    flat_taus = (taus if taus.dim() == 1
+                 else taus.unsqueeze(0).expand(n_critics, b, n).reshape(n_critics * b, n))
     return n_critics * quantile_huber_loss(current.reshape(n_critics * b, n), flat_target, flat_taus, kappa)
 
 
 class _WeightedQuantileHuber(torch.autograd.Function):
     """sum_bij w_bj rho^kappa_{tau_i}(target_bj - current_bi) with an analytic backward, as `_QuantileHuber`.
 
-    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g, g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
+    d/d current_bi = -sum_j w_bj |tau_i - 1{delta < 0}| g,
+    g = clip(delta / kappa, -1, 1) (sign for kappa = 0).
     """
 
     @staticmethod
@@ -566,7 +581,8 @@ class _WeightedQuantileHuber(torch.autograd.Function):
 
 def weighted_quantile_huber_loss(current: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
                                  taus: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
-    """Quantile Huber loss against weighted target atoms: mean_b sum_i sum_j w_bj rho^kappa_{tau_i}(delta_bij).
+    """Quantile Huber loss against weighted target atoms:
+    mean_b sum_i sum_j w_bj rho^kappa_{tau_i}(delta_bij).
 
     current: (B, N) at fractions taus (N,) or (B, N); target, weights: (B, M), constants, each row of
     weights summing to 1 (weights 1/M give `quantile_huber_loss`). delta_bij = target_bj - current_bi.
@@ -629,7 +645,8 @@ def discrete_actor_loss(probs: torch.Tensor, log_probs: torch.Tensor, q: torch.T
 # Copied from dsac.discrete_sac.discrete_temperature_loss
 def discrete_temperature_loss(log_alpha: torch.Tensor, probs: torch.Tensor, log_probs: torch.Tensor,
                               target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.2 line 9: mean_i (-alpha pi(s_i) . log pi(s_i) - alpha H),
+    alpha = exp(log_alpha).
 
     probs, log_probs: (B, A), treated as constants. d L / d alpha = mean entropy - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -678,7 +695,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -884,7 +901,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -1169,8 +1187,8 @@ class _SoftAgent:
                     last_log_time, last_log_step = now, t
                     if logger:
                         means = [float(v) for v in np.mean(stats, axis=0)] if stats else [""] * 4
-                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha, means[2],
-                                        means[3], sps, self.num_episodes])
+                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha,
+                                        means[2], means[3], sps, self.num_episodes])
                     stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)
@@ -1274,7 +1292,8 @@ class _GaussianPolicy:
             raise ValueError(f"{name}: needs a flat Box action space, got {space}")
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError(f"{name}: needs finite Box action bounds to squash into, got low={space.low}, "
-                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or RescaleAction")
+                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or "
+                             "RescaleAction")
         if not (space.high > space.low).all():
             raise ValueError(f"{name}: needs Box action bounds with high > low, got low={space.low}, "
                              f"high={space.high}")
@@ -1296,7 +1315,8 @@ class _GaussianPolicy:
 
     def _make_buffer(self) -> ReplayBuffer:
         return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape,
-                            action_shape=self.env.action_space.shape, seed=self.config.seed, device=self.device)
+                            action_shape=self.env.action_space.shape, seed=self.config.seed,
+                            device=self.device)
 
     def _policy(self, actor: nn.Module, obs: torch.Tensor, deterministic: bool = False,
                 with_log_prob: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -1345,18 +1365,19 @@ class _SoftmaxPolicy:
             raise ValueError(f"{name}: needs at least 2 discrete actions, got {space}")
         cfg = self.config
         if not (math.isfinite(cfg.target_entropy) and 0.0 <= cfg.target_entropy < math.log(int(space.n))):
-            raise ValueError(f"{name}: target_entropy must be in [0, log |A|) = [0, {math.log(int(space.n)):.4g}) "
-                             f"nats, got {cfg.target_entropy}")
+            raise ValueError(f"{name}: target_entropy must be in [0, log |A|) = "
+                             f"[0, {math.log(int(space.n)):.4g}) nats, got {cfg.target_entropy}")
         if cfg.discrete_target not in ("mixture", "sample"):
-            raise ValueError(f"{name}: discrete_target must be 'mixture' or 'sample', got {cfg.discrete_target!r}")
+            raise ValueError(f"{name}: discrete_target must be 'mixture' or 'sample', "
+                             f"got {cfg.discrete_target!r}")
 
     def _setup_actions(self) -> None:
         self.n_actions = int(self.env.action_space.n)
         self.target_entropy = float(self.config.target_entropy)
 
     def _make_buffer(self) -> ReplayBuffer:
-        return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape, n_actions=self.n_actions,
-                            seed=self.config.seed, device=self.device)
+        return ReplayBuffer(self.config.buffer_size, self.env.observation_space.shape,
+                            n_actions=self.n_actions, seed=self.config.seed, device=self.device)
 
     def _sample(self, probs: torch.Tensor) -> torch.Tensor:
         """One action per row of probs (B, A), drawn with the agent's generator: (B,) int64."""
@@ -1406,14 +1427,20 @@ class QRSAC(_GaussianPolicy, _SoftAgent):
         self.taus = quantile_midpoints(cfg.n_quantiles, self.device)  # (N,)
 
     def quantiles(self, obs, actions) -> torch.Tensor:
-        """q(s, a, tau_i) of every critic: (K, B, N) for obs (B, obs_dim) and env actions (B, d), no gradient."""
+        """q(s, a, tau_i) of every critic: (K, B, N) for obs (B, obs_dim) and env actions (B, d),
+        no gradient."""
         with torch.no_grad():
-            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(-1, self.obs_dim)
-            a = torch.as_tensor(np.asarray(actions, dtype=np.float32), device=self.device).reshape(-1, self.act_dim)
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32),
+                                device=self.device).reshape(-1, self.obs_dim)
+            a = torch.as_tensor(np.asarray(actions, dtype=np.float32),
+                                device=self.device).reshape(-1, self.act_dim)
             return self.critic(torch.cat([x, self._env_actions_to_unit(a)], dim=-1))
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.3 lines 6-15). Returns (critic loss, actor loss, entropy, mean q)."""
+        """One gradient step (Algorithm 3.3 lines 6-15).
+
+        Returns (critic loss, actor loss, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         obs, next_obs = batch.obs, batch.next_obs
@@ -1446,7 +1473,10 @@ class QRSAC(_GaussianPolicy, _SoftAgent):
 
 
 class DiscreteQRSAC(_SoftmaxPolicy, _SoftAgent):
-    """Discrete QRSAC agent (thesis Sec. 3.6). `DiscreteQRSAC(env, **overrides)`; see `DiscreteQRSACConfig`."""
+    """Discrete QRSAC agent (thesis Sec. 3.6).
+
+    `DiscreteQRSAC(env, **overrides)`; see `DiscreteQRSACConfig`.
+    """
 
     NAME = "DiscreteQRSAC"
     CONFIG = DiscreteQRSACConfig
@@ -1472,7 +1502,8 @@ class DiscreteQRSAC(_SoftmaxPolicy, _SoftAgent):
         self.taus = quantile_midpoints(cfg.n_quantiles, self.device)  # (N,)
 
     def _critic(self, net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
-        """(K, B, A, N) quantiles of every critic in `net` for obs (B, obs_dim), fp32 (also under autocast)."""
+        """(K, B, A, N) quantiles of every critic in `net` for obs (B, obs_dim), fp32
+        (also under autocast)."""
         with self._autocast():
             out = net(obs).float()  # (K, B, A N)
         return out.view(out.shape[0], out.shape[1], self.n_actions, self.config.n_quantiles)
@@ -1480,11 +1511,15 @@ class DiscreteQRSAC(_SoftmaxPolicy, _SoftAgent):
     def quantiles(self, obs) -> torch.Tensor:
         """q(s, ., tau_i) of every critic: (K, B, A, N) for obs (B, obs_dim), without gradient."""
         with torch.no_grad():
-            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(-1, self.obs_dim)
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32),
+                                device=self.device).reshape(-1, self.obs_dim)
             return self._critic(self.critic, x)
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.3 with Algorithm 3.2 lines 8-9). Returns (L_q, L_pi, entropy, mean q)."""
+        """One gradient step (Algorithm 3.3 with Algorithm 3.2 lines 8-9).
+
+        Returns (L_q, L_pi, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         obs, next_obs = batch.obs, batch.next_obs
@@ -1495,8 +1530,9 @@ class DiscreteQRSAC(_SoftmaxPolicy, _SoftAgent):
         log_probs = torch.log_softmax(logits, dim=-1)
         probs = log_probs.exp()
         if self.alpha_optimizer is not None:  # Algorithm 3.2 line 9
-            self._step(self.alpha_optimizer, discrete_temperature_loss(self.temperature.log_alpha, probs, log_probs,
-                                                                       self.target_entropy), self.temperature)
+            self._step(self.alpha_optimizer,
+                       discrete_temperature_loss(self.temperature.log_alpha, probs, log_probs,
+                                                 self.target_entropy), self.temperature)
         slow_actor = self.actor_target if self.actor_target is not None else self.actor
         with torch.no_grad():  # the target atoms of every next action a''
             with self._autocast():
@@ -1537,8 +1573,8 @@ def agent_for(env_name: str):
         space = env.action_space
     finally:
         env.close()
-    kind = "Discrete" if isinstance(space, gym.spaces.Discrete) else "Box" if isinstance(space, gym.spaces.Box) \
-        else None
+    kind = "Discrete" if isinstance(space, gym.spaces.Discrete) \
+        else "Box" if isinstance(space, gym.spaces.Box) else None
     if kind is None:
         raise ValueError(f"qrsac: no agent for the action space {space} of {env_name!r}")
     return VARIANTS[kind]

@@ -71,6 +71,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import gymnasium as gym
@@ -106,7 +107,8 @@ class SACConfig:
     tau: float = 0.005
     """Polyak coefficient of the critic (or value net) target (thesis `tau`); 1 = hard copy."""
     tau_pi: float = 0.005
-    """Polyak coefficient of the slow policy copy that samples a' for the target (thesis `tau_pi`); 1 = plain SAC."""
+    """Polyak coefficient of the slow policy copy that samples a' for the target (thesis `tau_pi`); 1 = plain
+    SAC."""
     alpha: float = 1.0
     """Initial (or, with learn_alpha=False, fixed) entropy temperature (thesis `alpha`)."""
     learn_alpha: bool = True
@@ -128,7 +130,8 @@ class SACConfig:
     precision: str = "fp32"
     """Arithmetic of the updates: 'fp32' or 'bf16' (autocast, fp32 master weights and losses)."""
     seed: int = 0
-    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the env."""
+    """Seed of the network initialisation, the policy noise, the warm-up actions, replay sampling and the
+    env."""
     device: str = "cpu"
     """Torch device."""
 
@@ -156,12 +159,13 @@ class MLP(nn.Module):
     def __init__(self, in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int):
         super().__init__()
         widths = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(widths))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *hidden, last = self.layers
         for layer in hidden:
-            x = F.linear(x, layer.weight, layer.bias).relu_()  # in place: addmm keeps its inputs, not its output
+            # in place: addmm keeps its inputs, not its output
+            x = F.linear(x, layer.weight, layer.bias).relu_()
         return F.linear(x, last.weight, last.bias)
 
 
@@ -217,7 +221,7 @@ class EnsembleMLP(nn.Module):
         self.n = n
         widths = [in_dim, *hidden_sizes, out_dim]
         self.params = nn.ParameterList()
-        for a, b in zip(widths[:-1], widths[1:]):
+        for a, b in pairwise(widths):
             bound = 1.0 / math.sqrt(a)
             self.params.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))  # weight
             self.params.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))  # bias
@@ -266,7 +270,7 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         target_params, online_params = list(target.parameters()), list(online.parameters())
         if tau == 1.0:
-            for t, o in zip(target_params, online_params):
+            for t, o in zip(target_params, online_params, strict=True):
                 t.copy_(o)
         else:
             torch._foreach_lerp_(target_params, online_params, tau)
@@ -326,7 +330,8 @@ def value_loss(v: torch.Tensor, q_pi: torch.Tensor, log_prob: torch.Tensor,
 
 
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H), alpha = exp(log_alpha).
+    """L_alpha of Algorithm 3.1 line 11 (Sec. 3.4): mean_i -alpha (log pi(a'_i | s_i) + H),
+    alpha = exp(log_alpha).
 
     log_prob: (B,), treated as a constant. d L / d alpha = (entropy estimate) - H: descending it raises
     alpha when the policy's entropy is below the target and lowers it when above.
@@ -348,7 +353,7 @@ def field_docs(config_cls) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
+    for node, after in pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr):
             if isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
                 docs[node.target.id] = after.value.value.strip()
@@ -554,7 +559,8 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     doc = (module.__doc__ or "").strip().splitlines()[0]
     parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=doc)
     run = parser.add_argument_group("run")
-    run.add_argument("--env", required=True, help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env", required=True,
+                     help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -669,8 +675,8 @@ class SAC:
                                 if cfg.value_net else None)
         self.alpha_optimizer = (torch.optim.Adam(self.temperature.parameters(), lr=cfg.alpha_lr)
                                 if cfg.learn_alpha else None)
-        self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape, action_shape=space.shape,
-                                   seed=cfg.seed, device=device)
+        self.buffer = ReplayBuffer(cfg.buffer_size, self.env.observation_space.shape,
+                                   action_shape=space.shape, seed=cfg.seed, device=device)
         self.rng = np.random.default_rng(cfg.seed)  # warm-up actions
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)  # policy noise
         self._autocast = bf16_autocast("SAC", cfg.precision, device)
@@ -692,9 +698,11 @@ class SAC:
             raise ValueError(f"SAC: needs a flat Box action space, got {space}")
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError(f"SAC: needs finite Box action bounds to squash into, got low={space.low}, "
-                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or RescaleAction")
+                             f"high={space.high}; wrap the env in gymnasium.wrappers.ClipAction or "
+                             "RescaleAction")
         if not (space.high > space.low).all():
-            raise ValueError(f"SAC: needs Box action bounds with high > low, got low={space.low}, high={space.high}")
+            raise ValueError(f"SAC: needs Box action bounds with high > low, got low={space.low}, "
+                             f"high={space.high}")
         obs_space = self.env.observation_space
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
             raise ValueError(f"SAC: needs a flat Box observation space, got {obs_space}")
@@ -783,7 +791,10 @@ class SAC:
         optimizer.step()
 
     def _train_step(self) -> tuple[float, float, float, float]:
-        """One gradient step (Algorithm 3.1 lines 6-15). Returns (critic loss, actor loss, entropy, mean q)."""
+        """One gradient step (Algorithm 3.1 lines 6-15).
+
+        Returns (critic loss, actor loss, entropy, mean q).
+        """
         cfg = self.config
         batch = self.buffer.sample(cfg.batch_size)
         obs, next_obs = batch.obs, batch.next_obs
@@ -908,8 +919,8 @@ class SAC:
                     last_log_time, last_log_step = now, t
                     if logger:
                         means = [float(v) for v in np.mean(stats, axis=0)] if stats else [""] * 4
-                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha, means[2],
-                                        means[3], sps, self.num_episodes])
+                        logger.metrics([t, self._elapsed + now - start, means[0], means[1], self.alpha,
+                                        means[2], means[3], sps, self.num_episodes])
                     stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)

@@ -93,9 +93,10 @@ def sac_pair(steps: int, precision: str = "fp32"):
         import gymnasium as gym
 
         return SB3SAC(
-            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000, learning_starts=256,
-            batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto_1.0",
-            target_entropy=-1.0, policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0,
+            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
+            learning_starts=256, batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+            ent_coef="auto_1.0", target_entropy=-1.0, policy_kwargs=dict(net_arch=[256, 256]), seed=seed,
+            device="cpu", verbose=0,
         )
 
     assert math.isclose(SAC("pendulum").target_entropy - math.log(2.0), -1.0)  # the same target on [-1, 1]
@@ -123,10 +124,11 @@ def qrsac_pair(steps: int, precision: str = "fp32"):
         import gymnasium as gym
 
         return TQC(
-            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000, learning_starts=256,
-            batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto_1.0",
-            target_entropy=-1.0, top_quantiles_to_drop_per_net=2,
-            policy_kwargs=dict(net_arch=[256, 256], n_critics=2, n_quantiles=25), seed=seed, device="cpu", verbose=0,
+            "MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
+            learning_starts=256, batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+            ent_coef="auto_1.0", target_entropy=-1.0, top_quantiles_to_drop_per_net=2,
+            policy_kwargs=dict(net_arch=[256, 256], n_critics=2, n_quantiles=25),
+            seed=seed, device="cpu", verbose=0,
         )
 
     return ours, theirs, "Pendulum-v1"
@@ -160,7 +162,8 @@ def main(argv=None) -> None:
     for rep in range(args.repeats):
         rates["dsac"].append(time_learn(ours(rep), args.steps))
         rates["sb3"].append(time_learn(theirs(rep), args.steps))
-        print(f"repeat {rep}: dsac {rates['dsac'][-1]:.0f} steps/s, sb3 {rates['sb3'][-1]:.0f} steps/s", flush=True)
+        print(f"repeat {rep}: dsac {rates['dsac'][-1]:.0f} steps/s, sb3 {rates['sb3'][-1]:.0f} steps/s",
+              flush=True)
     ours_med, theirs_med = statistics.median(rates["dsac"]), statistics.median(rates["sb3"])
     print(f"{args.pair} on {env_name}, {args.steps} steps x {args.repeats}, torch threads {args.threads}: "
           f"dsac {ours_med:.0f} steps/s, sb3 {theirs_med:.0f} steps/s, ratio {ours_med / theirs_med:.2f}x")

@@ -326,7 +326,8 @@ def comparisons(data: EnvData, extra: list[tuple[str, str]] = ()) -> list[tuple[
 
 def curve_panels(data: EnvData, panel_by: str) -> dict[str, list[str]]:
     """Panel title -> the variants drawn in it: 'none' one panel; 'algo' a panel per algorithm (a curve per
-    override tag); 'tag' a panel per override tag, e.g. each C (a curve per algorithm, thesis Figs. 4.3, 4.4)."""
+    override tag); 'tag' a panel per override tag, e.g. each C (a curve per algorithm,
+    thesis Figs. 4.3, 4.4)."""
     variants = sorted(data.curves, key=_variant_key)
     if panel_by == "none":
         return {"": variants}
@@ -356,7 +357,7 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (name, members) in zip(axes.flat, panels.items()):
+    for ax, (name, members) in zip(axes.flat, panels.items(), strict=False):
         for i, variant in enumerate(members):
             if ci == "t":
                 mean, lo, hi = mean_ci(data.curves[variant], confidence)
@@ -510,15 +511,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="interval of the curves: percentile bootstrap of the mean (default) or Student t")
     p.add_argument("--points", type=int, default=1000, help="points per plotted curve")
     p.add_argument("--panel-by", choices=("none", "algo", "tag"), default="none",
-                   help="algo: a panel per algorithm, a curve per override tag; tag: a panel per override tag "
-                        "(e.g. each C), a curve per algorithm (as thesis Figs. 4.3, 4.4)")
+                   help="algo: a panel per algorithm, a curve per override tag; tag: a panel per override "
+                        "tag (e.g. each C), a curve per algorithm (as thesis Figs. 4.3, 4.4)")
     p.add_argument("--envs", nargs="+", help="only these envs (run-dir names)")
     p.add_argument("--algos", nargs="+", help="only these algorithms")
     p.add_argument("--variants", nargs="+", metavar="VARIANT",
                    help="only these variants, named as in summary.md: 'qrsac' is the preset alone, "
                         "'qrsac [critic_hidden_sizes=512-512-512]' one override tag")
     p.add_argument("--compare", action="append", default=[], metavar="X:Y",
-                   help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); repeatable")
+                   help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); "
+                        "repeatable")
     p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
     p.add_argument("--include-unfinished", action="store_true",
                    help="also plot experiment runs without done.json (the curves then end at the shortest)")

@@ -61,7 +61,7 @@ def test_state_round_trip_gives_identical_next_sample():
     other = ReplayBuffer(6, (2,), n_actions=3, seed=99)
     other.load_state_dict(state)
     assert (len(other), other.pos) == (len(buf), buf.pos)
-    for a, b in zip(buf.sample(5), other.sample(5)):
+    for a, b in zip(buf.sample(5), other.sample(5), strict=True):
         assert torch.equal(a, b)
     # writes continue at the same position
     buf.add([9, 9], 0, 0.0, [9, 9], False)
@@ -82,7 +82,8 @@ def test_seeding():
 
 @pytest.mark.parametrize(
     "obs,reward,next_obs,field",
-    [([np.nan, 0], 0.0, [0, 0], "obs"), ([0, 0], np.inf, [0, 0], "reward"), ([0, 0], 0.0, [0, -np.inf], "next_obs")],
+    [([np.nan, 0], 0.0, [0, 0], "obs"), ([0, 0], np.inf, [0, 0], "reward"),
+     ([0, 0], 0.0, [0, -np.inf], "next_obs")],
 )
 def test_rejects_non_finite(obs, reward, next_obs, field):
     buf = ReplayBuffer(3, (2,), n_actions=2)

@@ -149,8 +149,22 @@ def test_learn_updates_and_predict(name):
 
 
 @pytest.mark.parametrize("name", AGENTS)
+def test_learn_and_load_errors_open_with_the_agent_and_method(name, tmp_path):
+    """The message starts with '<Agent>.<method>:' exactly: `match=name` alone let 'DiscreteDiscreteSAC.load'
+    through, since that contains 'DiscreteSAC'."""
+    with pytest.raises(ValueError, match=rf"^{name}\.learn: total_steps must be >= 0, got -1$"):
+        make(name).learn(-1)
+    other = AGENTS[(AGENTS.index(name) + 1) % len(AGENTS)]
+    path = tmp_path / f"{other}.pt"
+    make(other).save(path)
+    with pytest.raises(ValueError, match=rf"^{name}\.load: .* holds a '{other}' checkpoint, not {name}$"):
+        getattr(dsac, name).load(path)
+
+
+@pytest.mark.parametrize("name", AGENTS)
 def test_seeding(name):
-    a, b, c = make(name, seed=1).learn(STEPS), make(name, seed=1).learn(STEPS), make(name, seed=2).learn(STEPS)
+    a, b, c = (make(name, seed=1).learn(STEPS), make(name, seed=1).learn(STEPS),
+               make(name, seed=2).learn(STEPS))
     pa, pb, pc = network_params(a), network_params(b), network_params(c)
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
     assert any(not torch.equal(pa[k], pc[k]) for k in pa)
@@ -283,7 +297,8 @@ def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp
 @pytest.mark.parametrize("name", AGENTS)
 def test_cli_help_lists_every_field(name):
     _, _, _, module = CASES[name]
-    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
+                         timeout=120)
     assert out.returncode == 0
     config = getattr(dsac, name)("cartpole" if CASES[name][0] == "cartpole" else CASES[name][0]).config
     for field in vars(config):
@@ -291,7 +306,8 @@ def test_cli_help_lists_every_field(name):
     assert "at the end (0: no final evaluation)" in " ".join(out.stdout.split())  # argparse wraps lines
 
 
-# agent -> (config field, optimizer attribute, default epsilon; None = 0.01 / batch_size) of the quantile critics
+# agent -> (config field, optimizer attribute, default epsilon; None = 0.01 / batch_size) of the quantile
+# critics
 ADAM_EPS = {
     "QRDQN": ("adam_eps", "optimizer", None),
     "IQN": ("adam_eps", "optimizer", None),

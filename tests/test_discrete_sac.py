@@ -24,8 +24,8 @@ def test_losses_hand_computed():
     v = discrete_soft_value(probs, log_probs, q, alpha=0.5)
     assert torch.allclose(v, torch.tensor([1.5 + 0.5 * math.log(2.0), 2.0]))
     online = torch.tensor([[[1.0, 3.0], [2.0, 0.0]], [[2.0, 2.0], [5.0, 1.0]]], requires_grad=True)
-    loss = discrete_critic_loss(online, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0]),
-                                next_v=torch.tensor([2.0, 7.0]), gamma=0.5)
+    loss = discrete_critic_loss(online, torch.tensor([1, 0]), torch.tensor([1.0, 0.0]),
+                                torch.tensor([0.0, 1.0]), next_v=torch.tensor([2.0, 7.0]), gamma=0.5)
     # targets y = (1 + 0.5 * 2, 0) = (2, 0); critic 0: q(s, a) = (3, 2), critic 1: (2, 5)
     assert loss.item() == pytest.approx(0.5 * (1 + 4) / 2 + 0.5 * (0 + 25) / 2)
     loss.backward()
@@ -97,9 +97,10 @@ def test_presets_and_defaults():
         (256, 256), (128, 128), 10_000, 257)
     for alias in ("cruisecontrol", "lanekeeping-relative"):  # Tables A.7 and A.13
         p = discrete_sac.PRESETS[alias]
-        assert (p["target_update_interval"], p["target_entropy"], p["alpha"], p["learning_rate"]) == (4, 0.5, 1.0,
-                                                                                                     1.5e-4)
-        assert (p["actor_hidden_sizes"], p["critic_hidden_sizes"], p["tau"]) == ((128, 128), (512,) * 3, 0.005)
+        assert (p["target_update_interval"], p["target_entropy"], p["alpha"], p["learning_rate"]) == (
+            4, 0.5, 1.0, 1.5e-4)
+        assert (p["actor_hidden_sizes"], p["critic_hidden_sizes"], p["tau"]) == (
+            (128, 128), (512,) * 3, 0.005)
     assert DiscreteSAC("cartpole", tau_pi=1.0).actor_target is None
 
 
@@ -112,9 +113,11 @@ def test_policy_loss_with_target_and_slow_policy():
     old_critic = [p.clone() for p in agent.critic_target.parameters()]
     old_actor = [p.clone() for p in agent.actor_target.parameters()]
     agent.learn(1)  # step 66: a multiple of C
-    for old, new, cur in zip(old_critic, agent.critic_target.parameters(), agent.critic.parameters()):
+    for old, new, cur in zip(old_critic, agent.critic_target.parameters(), agent.critic.parameters(),
+                             strict=True):
         assert torch.allclose(new, 0.5 * cur + 0.5 * old)
-    for old, new, cur in zip(old_actor, agent.actor_target.parameters(), agent.actor.parameters()):
+    for old, new, cur in zip(old_actor, agent.actor_target.parameters(), agent.actor.parameters(),
+                             strict=True):
         assert torch.allclose(new, 0.25 * cur + 0.75 * old)
 
 
@@ -132,7 +135,7 @@ def test_predict_sampling_and_two_agents_independent():
         a.learn(50)
         torch.rand(10)
         b.learn(50)
-    assert all(torch.equal(x, y) for x, y in zip(solo.actor.parameters(), a.actor.parameters()))
+    assert all(torch.equal(x, y) for x, y in zip(solo.actor.parameters(), a.actor.parameters(), strict=True))
     assert solo.episodes == a.episodes
 
 

@@ -58,9 +58,12 @@ def test_presets_and_overrides(monkeypatch):
 
 def test_thesis_table_a1_defaults():
     cfg = DQN("cartpole").config
-    assert (cfg.buffer_size, cfg.learning_starts, cfg.batch_size, cfg.learning_rate) == (10_000, 257, 256, 2.5e-4)
-    assert (cfg.exploration_initial_eps, cfg.exploration_final_eps, cfg.exploration_steps) == (1.0, 0.05, 5000)
-    assert (cfg.gamma, cfg.hidden_sizes, cfg.target_update_interval, cfg.loss) == (0.99, (128, 128), 100, "mse")
+    assert (cfg.buffer_size, cfg.learning_starts, cfg.batch_size, cfg.learning_rate) == (
+        10_000, 257, 256, 2.5e-4)
+    assert (cfg.exploration_initial_eps, cfg.exploration_final_eps, cfg.exploration_steps) == (
+        1.0, 0.05, 5000)
+    assert (cfg.gamma, cfg.hidden_sizes, cfg.target_update_interval, cfg.loss) == (
+        0.99, (128, 128), 100, "mse")
 
 
 def set_preference(net, action):
@@ -120,7 +123,11 @@ def test_numpy_forward_follows_the_parameters_however_they_change(tmp_path):
 def test_hard_target_update_every_c_steps():
     agent = DQN("cartpole", target_update_interval=50, learning_starts=10, batch_size=8, hidden_sizes=(8,))
     agent.learn(50)
-    same = lambda: all(torch.equal(a, b) for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters()))
+
+    def same():
+        return all(torch.equal(a, b)
+                   for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(), strict=True))
+
     assert same()
     agent.learn(10)
     assert not same()
@@ -161,7 +168,7 @@ def test_learn_continues_across_calls():
     a.learn(150)
     b.learn(70).learn(80)
     assert a.episodes == b.episodes
-    assert all(torch.equal(x, y) for x, y in zip(a.q_net.parameters(), b.q_net.parameters()))
+    assert all(torch.equal(x, y) for x, y in zip(a.q_net.parameters(), b.q_net.parameters(), strict=True))
 
 
 def test_callback_can_stop_training():
@@ -268,9 +275,10 @@ def test_target_cache_gives_the_same_update():
     direct._use_target_cache = False
     for agent in (cached, direct):
         agent._train_step()
-    for a, b in zip(cached.q_net.parameters(), direct.q_net.parameters()):
+    for a, b in zip(cached.q_net.parameters(), direct.q_net.parameters(), strict=True):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-7)
-    assert any(not torch.equal(a, b) for a, b in zip(cached.q_net.parameters(), cached.target_net.parameters()))
+    assert any(not torch.equal(a, b)
+               for a, b in zip(cached.q_net.parameters(), cached.target_net.parameters(), strict=True))
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"amsgrad": True}, {"weight_decay": 0.1}])
@@ -289,8 +297,8 @@ def test_fused_adam_step_equals_optimizer_step(kwargs):
             model(x).pow(2).mean().backward()
         opts[0].step()
         dqn.fused_adam_step(opts[1])
-    for a, b in zip(net.parameters(), twin.parameters()):
+    for a, b in zip(net.parameters(), twin.parameters(), strict=True):
         assert torch.equal(a, b)
-    for a, b in zip(opts[0].state.values(), opts[1].state.values()):
+    for a, b in zip(opts[0].state.values(), opts[1].state.values(), strict=True):
         assert all(torch.equal(a[k], b[k]) for k in a)
     assert not torch.equal(net.layers[0].weight, initial)  # the steps did update

@@ -300,7 +300,8 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
     dqn_c500 = _specs(_cli_groups(["--algos", "dqn", "--envs", "lanekeeping-relative",
                                    "--grid", "target_update_interval=500", *common]), "driving", tmp_path)
     deep_state = _specs(_cli_groups(["--algos", "iqnsac", "--envs", "lanekeeping",
-                                     "--grid", "state_hidden_sizes=[[256,256]]", *common]), "driving", tmp_path)
+                                     "--grid", "state_hidden_sizes=[[256,256]]", *common]),
+                        "driving", tmp_path)
     assert len(dqn_c500) == len(deep_state) == 5 and set(cruise) | set(dqn_c500) | set(deep_state) <= driving
     import dsac.iqnsac
     import dsac.qrsac

@@ -309,7 +309,8 @@ def test_train_step_weights_the_loss_with_the_taus_of_the_forward_pass(share, mo
     shape = (8,) if share else (32, 8)
     assert online_taus.shape == shape and torch.equal(seen["loss_taus"], online_taus)
     assert target_taus.shape == ((16,) if share else (32, 16))  # K distorted taus for a*, then the N' taus'
-    assert torch.equal(select_taus, target_taus[..., :8])  # double_q: the online q_beta at those K taus picks a*
+    # double_q: the online q_beta at those K taus picks a*
+    assert torch.equal(select_taus, target_taus[..., :8])
     assert torch.all(target_taus[..., :8] <= 0.5)  # cvar:0.5 in a* (risk_in_target)
     assert not torch.equal(target_taus[..., 8:], online_taus)  # tau' drawn independently of tau
 

@@ -1,4 +1,5 @@
-"""IQNSAC and Discrete IQNSAC: the network, tau consistency, risk distortions and behaviour; learning (slow)."""
+"""IQNSAC and Discrete IQNSAC: the network, tau consistency, risk distortions and behaviour;
+learning (slow)."""
 
 import copy
 
@@ -32,7 +33,8 @@ def test_network_shapes_and_hadamard_structure():
 
 @pytest.mark.parametrize("n, out, shared", [(1, 2, True), (1, 2, False), (2, 1, True), (2, 3, False)])
 def test_one_layer_final_net_equals_the_explicit_hadamard_product(n, out, shared):
-    # with q_c a single linear layer the forward skips the (n, B, T, E) product tensor: same values, same grads
+    # with q_c a single linear layer the forward skips the (n, B, T, E) product tensor:
+    # same values, same grads
     torch.manual_seed(0)
     net = EnsembleIQN(n, 5, (8,), 12, (), out)
     x, taus = torch.randn(7, 5), torch.rand(1 if shared else 7, 4)
@@ -46,7 +48,7 @@ def test_one_layer_final_net_equals_the_explicit_hadamard_product(n, out, shared
     assert torch.allclose(ours, ref, atol=1e-6)
     g_ours = torch.autograd.grad(ours.square().sum(), p)
     g_ref = torch.autograd.grad(ref.square().sum(), p)
-    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_ours, g_ref))
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(g_ours, g_ref, strict=True))
 
 
 def test_risk_distortions_against_their_formulas():
@@ -54,8 +56,8 @@ def test_risk_distortions_against_their_formulas():
     assert torch.equal(distort(taus, "neutral"), taus)
     assert torch.allclose(distort(taus, "cvar:0.25"), 0.25 * taus)
     normal = torch.distributions.Normal(0.0, 1.0)
-    assert distort(torch.tensor([0.5]), "wang:-0.75").item() == pytest.approx(normal.cdf(torch.tensor(-0.75)).item(),
-                                                                                     abs=1e-6)
+    assert distort(torch.tensor([0.5]), "wang:-0.75").item() == pytest.approx(
+        normal.cdf(torch.tensor(-0.75)).item(), abs=1e-6)
     t, eta = 0.3, 0.71
     cpw = t**eta / (t**eta + (1 - t) ** eta) ** (1 / eta)
     assert distort(torch.tensor([t]), "cpw:0.71").item() == pytest.approx(cpw, rel=1e-6)
@@ -116,7 +118,8 @@ def test_tau_consistency(name, env, sampling, monkeypatch):
 
 
 class RiskyChoice(gym.Env):
-    """One step: a < 0 is safe (reward 1); a >= 0 is risky (+3 w.p. 3/4, -3 w.p. 1/4: mean 1.5, CVaR_0.25 -3)."""
+    """One step: a < 0 is safe (reward 1); a >= 0 is risky
+    (+3 w.p. 3/4, -3 w.p. 1/4: mean 1.5, CVaR_0.25 -3)."""
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)

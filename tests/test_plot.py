@@ -167,8 +167,8 @@ def test_plot_cli_on_a_fake_experiment(tmp_path):
     qrdqn = sorted(float(r["final_score"]) for r in rows if r["algo"] == "qrdqn")
     assert qrdqn == [20.0, 21.0, 22.0, 23.0]
     # --panel-by algo draws one panel per algorithm
-    assert plot.main([str(root), "--window", "50", "--reps", "50", "--panel-by", "algo", "--envs", "pendulum", "--ci", "t",
-                      "--out", str(tmp_path / "p2")]) == 0
+    assert plot.main([str(root), "--window", "50", "--reps", "50", "--panel-by", "algo", "--envs", "pendulum",
+                      "--ci", "t", "--out", str(tmp_path / "p2")]) == 0
     assert (tmp_path / "p2" / "curves_pendulum.png").exists()
 
 
@@ -186,10 +186,12 @@ def test_overall_row_with_several_envs(tmp_path):
 
 def test_variants_sort_by_algorithm_then_numbers_in_natural_order():
     variants = ["iqn [target_update_interval=2]", "dqn [target_update_interval=100]", "qrdqn [lr=1e-3]",
-                "dqn [target_update_interval=1]", "qrdqn [lr=2.5e-4]", "dqn [target_update_interval=20]", "dqn"]
+                "dqn [target_update_interval=1]", "qrdqn [lr=2.5e-4]", "dqn [target_update_interval=20]",
+                "dqn"]
     assert sorted(variants, key=plot._variant_key) == [
         "dqn", "dqn [target_update_interval=1]", "dqn [target_update_interval=20]",
-        "dqn [target_update_interval=100]", "qrdqn [lr=2.5e-4]", "qrdqn [lr=1e-3]", "iqn [target_update_interval=2]"]
+        "dqn [target_update_interval=100]", "qrdqn [lr=2.5e-4]", "qrdqn [lr=1e-3]",
+        "iqn [target_update_interval=2]"]
 
 
 def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
@@ -197,7 +199,8 @@ def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
     for seed in range(2):
         for algo in ("iqn", "dqn"):
             for c in (100, 1, 20):
-                _fake_run(root, "cartpole", algo, seed, [(10, float(c))] * 5, tag=f"target_update_interval={c}")
+                _fake_run(root, "cartpole", algo, seed, [(10, float(c))] * 5,
+                          tag=f"target_update_interval={c}")
     runs = plot.load_runs(root)
     data = plot.analyse_env("cartpole", runs, window=10, final_window=10, points=20)
     tags = [f"target_update_interval={c}" for c in (1, 20, 100)]
@@ -228,7 +231,8 @@ def test_unfinished_experiment_runs_are_skipped_unless_asked_for(tmp_path, capsy
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn"]) == 0
     rows = list(csv.DictReader(open(root / "plots" / "final_scores.csv")))
     assert [(r["seed"], r["steps_used"]) for r in rows] == [("0", "300")]
-    assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn", "--include-unfinished"]) == 0
+    assert plot.main([str(root), "--window", "10", "--reps", "20", "--algos", "dqn",
+                      "--include-unfinished"]) == 0
     rows = list(csv.DictReader(open(root / "plots" / "final_scores.csv")))
     assert [(r["seed"], r["steps_used"]) for r in rows] == [("0", "30"), ("1", "30"), ("2", "30")]
 

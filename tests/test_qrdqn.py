@@ -146,10 +146,13 @@ def test_double_q_chooses_a_star_by_the_online_network_and_evaluates_it_with_the
     actions, rewards, terminated = torch.tensor([0]), torch.tensor([0.5]), torch.tensor([0.0])
     current = quantiles[:, 0]
     plain = qrdqn_loss(quantiles, actions, rewards, target_next, terminated, 0.9)
-    double = qrdqn_loss(quantiles, actions, rewards, target_next, terminated, 0.9, next_quantiles_online=online_next)
+    double = qrdqn_loss(quantiles, actions, rewards, target_next, terminated, 0.9,
+                        next_quantiles_online=online_next)
     # plain: a* = 1, atoms 0.5 + 0.9 * 3; double: a* = 0 (online), its atoms from the target: 0.5 + 0.9 * 1
-    assert torch.allclose(plain, quantile_huber_loss(current, torch.full((1, n), 0.5 + 0.9 * 3.0), quantile_midpoints(n)))
-    assert torch.allclose(double, quantile_huber_loss(current, torch.full((1, n), 0.5 + 0.9 * 1.0), quantile_midpoints(n)))
+    assert torch.allclose(plain, quantile_huber_loss(current, torch.full((1, n), 0.5 + 0.9 * 3.0),
+                                                     quantile_midpoints(n)))
+    assert torch.allclose(double, quantile_huber_loss(current, torch.full((1, n), 0.5 + 0.9 * 1.0),
+                                                      quantile_midpoints(n)))
     # the agent passes its online network's next-state quantiles only with double_q
     agent = QRDQN("cartpole", **TINY, double_q=True).learn(TINY["learning_starts"] + 5)
     assert agent.n_updates > 0

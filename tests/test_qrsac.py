@@ -67,8 +67,8 @@ def test_parse_critic_rule_and_agent_errors():
     for name, env in (("QRSAC", "pendulum"), ("DiscreteQRSAC", "cartpole")):
         cls = getattr(qrsac, name)
         for bad in (dict(critic_rule="single", n_critics=2), dict(critic_rule="min_mean", n_critics=1),
-                    dict(critic_rule="truncate:8", n_critics=2), dict(critic_rule="nope"), dict(n_quantiles=0),
-                    dict(kappa=-1.0), dict(tau=0.0), dict(tau_pi=1.5), dict(alpha=0.0)):
+                    dict(critic_rule="truncate:8", n_critics=2), dict(critic_rule="nope"),
+                    dict(n_quantiles=0), dict(kappa=-1.0), dict(tau=0.0), dict(tau_pi=1.5), dict(alpha=0.0)):
             with pytest.raises(ValueError, match=name):
                 cls(env, **{**TINY, **bad})
     with pytest.raises(ValueError, match="DiscreteQRSAC.*discrete_target"):
@@ -114,7 +114,8 @@ def test_weighted_loss_value_and_gradient_match_the_definition(kappa, per_sample
     ours = weighted_quantile_huber_loss(cur, tgt, weights, taus, kappa)
     # the definition, written out: mean_b sum_i sum_j w_bj |tau_i - 1{d < 0}| L_kappa(d) / kappa
     d = tgt.unsqueeze(1) - cur.unsqueeze(2)  # (B, N, M)
-    huber = d.abs() if kappa == 0 else torch.where(d.abs() <= kappa, 0.5 * d**2 / kappa, d.abs() - 0.5 * kappa)
+    huber = (d.abs() if kappa == 0
+             else torch.where(d.abs() <= kappa, 0.5 * d**2 / kappa, d.abs() - 0.5 * kappa))
     t = taus.reshape(-1, 5, 1)
     ref = ((t - (d < 0).float()).abs() * huber * weights.unsqueeze(1)).sum(dim=(1, 2)).mean()
     assert ours.item() == pytest.approx(ref.item(), rel=1e-5)
@@ -123,7 +124,8 @@ def test_weighted_loss_value_and_gradient_match_the_definition(kappa, per_sample
 
 
 def test_mixture_loss_equals_the_expectation_of_the_sampled_loss():
-    """The weighted ('mixture') loss is E over a''_b ~ pi(. | s'_b), independently per b, of the sampled loss."""
+    """The weighted ('mixture') loss is E over a''_b ~ pi(. | s'_b), independently per b, of the sampled
+    loss."""
     g = torch.Generator().manual_seed(3)
     k, b, a, n, m = 2, 2, 3, 4, 5
     current = torch.randn(k, b, n, generator=g, requires_grad=True)
@@ -143,8 +145,8 @@ def test_mixture_loss_equals_the_expectation_of_the_sampled_loss():
     # IQN-style per-sample taus (B, N) give the same identity
     taus_b = torch.rand(b, n, generator=g)
     mixture = discrete_quantile_critic_loss(current, atoms, probs, taus_b, 1.0)
-    expected = sum(probs[0, i] * probs[1, j] * discrete_quantile_critic_loss(current, atoms, probs, taus_b, 1.0,
-                                                                              torch.tensor([i, j]))
+    expected = sum(probs[0, i] * probs[1, j] * discrete_quantile_critic_loss(current, atoms, probs, taus_b,
+                                                                              1.0, torch.tensor([i, j]))
                    for i in range(a) for j in range(a))
     assert mixture.item() == pytest.approx(float(expected.detach()), rel=1e-5)
 
@@ -173,7 +175,7 @@ def test_rules_run_and_update_every_critic(rule, n):
         before = [p.detach().clone() for p in agent.critic.parameters()]
         agent.learn(120)
         assert agent.n_updates > 0
-        for p0, p1 in zip(before, agent.critic.parameters()):
+        for p0, p1 in zip(before, agent.critic.parameters(), strict=True):
             assert all(not torch.equal(p0[i], p1[i]) for i in range(n))  # every member moved
 
 
@@ -182,8 +184,8 @@ def test_discrete_sample_target_uses_the_agent_generator():
     b = DiscreteQRSAC("cartpole", **TINY, discrete_target="sample").learn(150)
     c = DiscreteQRSAC("cartpole", **TINY).learn(150)
     pa, pb, pc = (list(x.critic.parameters()) for x in (a, b, c))
-    assert all(torch.equal(x, y) for x, y in zip(pa, pb))
-    assert any(not torch.equal(x, y) for x, y in zip(pa, pc))
+    assert all(torch.equal(x, y) for x, y in zip(pa, pb, strict=True))
+    assert any(not torch.equal(x, y) for x, y in zip(pa, pc, strict=True))
 
 
 def test_actor_step_leaves_no_critic_weight_gradients(monkeypatch):
@@ -202,7 +204,7 @@ def test_actor_step_leaves_no_critic_weight_gradients(monkeypatch):
     agent._train_step()
     assert "grads" in seen
     # the actor's backward ran after the critic step: critic grads are still exactly the critic loss's
-    assert all(torch.equal(g, p.grad) for g, p in zip(seen["grads"], agent.critic.parameters()))
+    assert all(torch.equal(g, p.grad) for g, p in zip(seen["grads"], agent.critic.parameters(), strict=True))
 
 
 def test_bf16_precision_runs_with_fp32_weights_and_losses():
@@ -264,8 +266,9 @@ def test_qrsac_truncate_against_sb3_contrib_tqc():
         agent = QRSAC("pendulum", seed=seed).learn(steps)
         ours.append(float(agent.evaluate(10).mean()))
         model = TQC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
-                    learning_starts=100, batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
-                    top_quantiles_to_drop_per_net=2, ent_coef="auto_1.0", target_entropy=-1.0,
+                    learning_starts=100, batch_size=256, tau=0.005, gamma=0.99, train_freq=1,
+                    gradient_steps=1, top_quantiles_to_drop_per_net=2, ent_coef="auto_1.0",
+                    target_entropy=-1.0,
                     policy_kwargs=dict(net_arch=[256, 256], n_critics=2, n_quantiles=25), seed=seed,
                     device="cpu", verbose=0)
         model.learn(steps)

@@ -55,7 +55,8 @@ def test_log_prob_matches_transformed_distribution():
     # exact in float64 wherever the reference's atanh(tanh(u)) is (|tanh u| not within 1e-9 of 1)
     mask = torch.tanh(u.double()).abs().amax(dim=1) < 1 - 1e-9
     assert mask.sum() > 200
-    ours64 = squashed_gaussian_log_prob(u.double(), mean.double(), log_std.double(), torch.log(scale).double())
+    ours64 = squashed_gaussian_log_prob(u.double(), mean.double(), log_std.double(),
+                                        torch.log(scale).double())
     assert torch.allclose(ours64[mask], reference[mask], rtol=1e-7, atol=1e-6)
     ours32 = squashed_gaussian_log_prob(u, mean, log_std, torch.log(scale))  # the float32 path
     assert torch.allclose(ours32.double()[mask], reference[mask], rtol=1e-4, atol=1e-3)
@@ -90,8 +91,8 @@ def test_infinite_bounds_and_bad_hyperparameters():
     with pytest.raises(ValueError, match="SAC: needs finite Box action bounds"):
         SAC(BoxEnv(low=(0.0, -np.inf), high=(1.0, np.inf)))
     for bad in (dict(tau=0.0), dict(tau=1.5), dict(tau_pi=0.0), dict(alpha=0.0), dict(alpha_lr=0.0),
-                dict(n_critics=0), dict(precision="fp16"), dict(actor_hidden_sizes=()), dict(max_grad_norm=0.0),
-                dict(target_entropy=float("nan"))):
+                dict(n_critics=0), dict(precision="fp16"), dict(actor_hidden_sizes=()),
+                dict(max_grad_norm=0.0), dict(target_entropy=float("nan"))):
         with pytest.raises(ValueError, match="^SAC: "):
             SAC("pendulum", **bad)
 
@@ -145,7 +146,8 @@ def fill(agent, n=200):
 @pytest.mark.parametrize("target,direction", [(5.0, 1), (-20.0, -1)])
 def test_temperature_follows_entropy(target, direction):
     # entropy of a fresh policy on pendulum is about 0.5 nats: below +5, above -20
-    agent = fill(SAC("pendulum", **{**TINY, "learning_starts": 10_000}, alpha=0.3, alpha_lr=1e-2, target_entropy=target))
+    agent = fill(SAC("pendulum", **{**TINY, "learning_starts": 10_000}, alpha=0.3, alpha_lr=1e-2,
+                     target_entropy=target))
     with torch.no_grad():
         entropy = -agent._policy(agent.actor, agent.buffer.sample(64).obs)[1].mean().item()
     assert -20 < entropy < 5
@@ -179,7 +181,7 @@ def test_default_target_entropy_and_presets():
 
 
 def params_equal(a, b):
-    return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
+    return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
 
 
 def test_polyak_every_c_steps_and_slow_policy():
@@ -191,15 +193,17 @@ def test_polyak_every_c_steps_and_slow_policy():
     actor_target = [p.clone() for p in agent.actor_target.parameters()]
     assert not params_equal(agent.critic_target, agent.critic)
     agent.learn(1)  # step 65: a gradient step, a multiple of C -> Polyak
-    for old, new, online in zip(critic_target, agent.critic_target.parameters(), agent.critic.parameters()):
+    for old, new, online in zip(critic_target, agent.critic_target.parameters(), agent.critic.parameters(),
+                                strict=True):
         assert torch.allclose(new, 0.5 * online + 0.5 * old)
-    for old, new, online in zip(actor_target, agent.actor_target.parameters(), agent.actor.parameters()):
+    for old, new, online in zip(actor_target, agent.actor_target.parameters(), agent.actor.parameters(),
+                                strict=True):
         assert torch.allclose(new, 0.25 * online + 0.75 * old)
     frozen = [p.clone() for p in agent.critic_target.parameters()]
     agent.learn(4)  # steps 66-69: gradient steps, no target update
-    assert all(torch.equal(a, b) for a, b in zip(frozen, agent.critic_target.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(frozen, agent.critic_target.parameters(), strict=True))
     agent.learn(1)
-    assert not all(torch.equal(a, b) for a, b in zip(frozen, agent.critic_target.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(frozen, agent.critic_target.parameters(), strict=True))
 
 
 def test_value_net_path():
@@ -208,8 +212,9 @@ def test_value_net_path():
     value = [p.clone() for p in agent.value.parameters()]
     value_target = [p.clone() for p in agent.value_target.parameters()]
     agent.learn(200)
-    assert not any(torch.equal(a, b) for a, b in zip(value, agent.value.parameters()))
-    assert not any(torch.equal(a, b) for a, b in zip(value_target, agent.value_target.parameters()))
+    assert not any(torch.equal(a, b) for a, b in zip(value, agent.value.parameters(), strict=True))
+    assert not any(torch.equal(a, b)
+                   for a, b in zip(value_target, agent.value_target.parameters(), strict=True))
     state = agent.state_dict()
     assert "value" in state["modules"] and "value_optimizer" in state["optimizers"]
     also_slow = SAC("pendulum", **TINY, value_net=True, tau_pi=0.1).learn(120)
@@ -229,7 +234,7 @@ def test_two_agents_in_one_process_are_independent():
         a.learn(50)
         torch.rand(10)
         b.learn(50)
-    assert all(torch.equal(x, y) for x, y in zip(solo.actor.parameters(), a.actor.parameters()))
+    assert all(torch.equal(x, y) for x, y in zip(solo.actor.parameters(), a.actor.parameters(), strict=True))
     assert solo.episodes == a.episodes
 
 
@@ -270,7 +275,8 @@ def test_against_sb3_sac(precision):
         # our target entropy is in env-action nats; SB3's on [-1, 1]: subtract sum(log scale) = log 2
         model = SB3SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, buffer_size=1_000_000,
                        learning_starts=100, batch_size=256, tau=0.005, gamma=0.99, train_freq=1,
-                       gradient_steps=1, ent_coef="auto_1.0", target_entropy=agent.target_entropy - math.log(2.0),
+                       gradient_steps=1, ent_coef="auto_1.0",
+                       target_entropy=agent.target_entropy - math.log(2.0),
                        policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0)
         model.learn(steps)
         env, returns = gym.make("Pendulum-v1"), []
