@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -139,8 +141,35 @@ def qrsac_bf16_pair(steps: int):
     return qrsac_pair(steps, precision="bf16")
 
 
+def discrete_iqnsac_pair(steps: int):
+    """Discrete IQNSAC, cruise-control preset (Table A.9: one 512-wide IQN critic, 10 taus, batch 256),
+    the slowest driving run. SB3 has no Discrete IQNSAC: the reference column is sb3-contrib's QR-DQN
+    with dsac.qrdqn's cruise-control preset (512-512-512, 25 quantiles, C = 2000), a yardstick on the
+    same env, not a like-for-like pair. Both start the gradient steps at step 257."""
+    import gymnasium as gym
+    from sb3_contrib import QRDQN as SB3QRDQN
+
+    import envs
+    from dsac import DiscreteIQNSAC
+
+    def ours(seed):
+        return DiscreteIQNSAC("cruisecontrol", seed=seed)
+
+    def theirs(seed):
+        return SB3QRDQN(
+            "MlpPolicy", gym.make(envs.resolve("cruisecontrol")), learning_rate=2.5e-4, buffer_size=10_000,
+            learning_starts=257, batch_size=256, gamma=0.99, train_freq=1, gradient_steps=1,
+            target_update_interval=2000, exploration_initial_eps=1.0, exploration_final_eps=0.05,
+            exploration_fraction=min(1.0, 20_000 / steps), max_grad_norm=1e10,
+            policy_kwargs=dict(net_arch=[512, 512, 512], n_quantiles=25), seed=seed, device="cpu", verbose=0,
+        )
+
+    return ours, theirs, "cruisecontrol"
+
+
 PAIRS = {"dqn": dqn_pair, "sac": sac_pair, "sac-bf16": sac_bf16_pair, "qrsac": qrsac_pair,
-         "qrsac-bf16": qrsac_bf16_pair, "qrdqn": qrdqn_pair, "iqn": iqn_pair}
+         "qrsac-bf16": qrsac_bf16_pair, "qrdqn": qrdqn_pair, "iqn": iqn_pair,
+         "discrete-iqnsac": discrete_iqnsac_pair}
 
 
 def time_learn(model, steps: int) -> float:
@@ -155,18 +184,29 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=5000, help="env steps per timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per side")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads for both sides")
+    parser.add_argument("--malloc", choices=("reuse", "default"), default="default",
+                        help="glibc allocator for both sides: 'reuse' keeps freed memory "
+                             "(experiment.reuse_freed_memory, as experiment.py --malloc-reuse)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    malloc = "malloc: glibc defaults"
+    if args.malloc == "reuse":
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from experiment import reuse_freed_memory
+
+        malloc = reuse_freed_memory()
+    print(malloc, flush=True)
     ours, theirs, env_name = PAIRS[args.pair](args.steps)
     rates = {"dsac": [], "sb3": []}
     for rep in range(args.repeats):
         rates["dsac"].append(time_learn(ours(rep), args.steps))
         rates["sb3"].append(time_learn(theirs(rep), args.steps))
-        print(f"repeat {rep}: dsac {rates['dsac'][-1]:.0f} steps/s, sb3 {rates['sb3'][-1]:.0f} steps/s",
+        print(f"repeat {rep}: dsac {rates['dsac'][-1]:.1f} steps/s, sb3 {rates['sb3'][-1]:.1f} steps/s",
               flush=True)
     ours_med, theirs_med = statistics.median(rates["dsac"]), statistics.median(rates["sb3"])
-    print(f"{args.pair} on {env_name}, {args.steps} steps x {args.repeats}, torch threads {args.threads}: "
-          f"dsac {ours_med:.0f} steps/s, sb3 {theirs_med:.0f} steps/s, ratio {ours_med / theirs_med:.2f}x")
+    print(f"{args.pair} on {env_name}, {args.steps} steps x {args.repeats}, torch threads {args.threads}, "
+          f"malloc {args.malloc}: "
+          f"dsac {ours_med:.1f} steps/s, sb3 {theirs_med:.1f} steps/s, ratio {ours_med / theirs_med:.2f}x")
 
 
 if __name__ == "__main__":

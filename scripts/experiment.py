@@ -6,9 +6,9 @@ writes the usual run directory at
     <results>/<experiment>/<env>/<algo>[/<override-tag>]/seed<k>/
 
 plus three files of this script: `spec.json` (what the run is), `overrides.json` (the config handed to
-the agent CLI with `--config`), `run.log` (the CLI's output, after one line per launch with the command
-and one with the platform: versions, torch's CPU capability, numpy's BLAS kernel, the CPU) and, once it
-has finished, `done.json`.
+the agent CLI with `--config`), `run.log` (the CLI's output, after one line per launch with the command,
+one with the platform: versions, torch's CPU capability, numpy's BLAS kernel, the CPU, and one with the
+allocator setting, see `reuse_freed_memory`) and, once it has finished, `done.json`.
 
 Examples:
 
@@ -76,15 +76,16 @@ class RunSpec:
     eval_episodes: int
     run_dir: str
     threads: int = 1  # torch threads of the run; a launch setting, not part of what the run is
+    reuse_memory: bool = False  # reuse_freed_memory() in the run's process (--malloc-reuse); a launch setting
 
     def identity(self) -> dict:
         """What makes two specs the same run (the step budget may change between launches)."""
         return dict(algo=self.algo, env=self.env, seed=self.seed, overrides=self.overrides)
 
     def record(self) -> dict:
-        """What spec.json holds: every field but `threads`, which each launch line of run.log names (a
-        re-launch rewrites spec.json, also of finished runs)."""
-        return {k: v for k, v in asdict(self).items() if k != "threads"}
+        """What spec.json holds: every field but the launch settings `threads` and `reuse_memory`, which
+        each launch of run.log names (a re-launch rewrites spec.json, also of finished runs)."""
+        return {k: v for k, v in asdict(self).items() if k not in ("threads", "reuse_memory")}
 
 
 def parse_value(text: str):
@@ -321,6 +322,44 @@ def _set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+# mallopt's option codes (malloc.h) and the values `reuse_freed_memory` sets
+MALLOC_REUSE = {"M_MMAP_THRESHOLD": (-3, 32 << 20), "M_TRIM_THRESHOLD": (-1, 1 << 30)}
+
+
+def reuse_freed_memory() -> str:
+    """glibc: keep freed memory for the next allocation instead of handing it back to the OS. Returns the
+    line that run.log records.
+
+    By default glibc serves a large allocation with a fresh mmap (above an adaptive threshold) and gives
+    heap memory back at free() once more than the trim threshold is free at the top. Every update then
+    allocates its activations and gradients again on fresh pages, and each first touch of a page is a
+    page fault in which the kernel zeroes it. M_MMAP_THRESHOLD = 32 MiB (glibc's cap for that option) and
+    M_TRIM_THRESHOLD = 1 GiB keep the freed memory in the heap, where the next update reuses it; the same
+    as starting python with MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824. The
+    process keeps its peak heap, which every update reaches anyway. Float results are unchanged (torch
+    aligns every tensor to 64 bytes either way).
+
+    Opt-in (`--malloc-reuse`), because it is not faster everywhere: measured with scripts/bench.py,
+    Discrete IQNSAC on cruisecontrol (5 MiB activations) gained and IQN on CartPole lost; the figures are
+    in docs/results.md, "Cost of the driving runs".
+    """
+    import ctypes
+
+    if not sys.platform.startswith("linux"):
+        return f"malloc: unchanged ({sys.platform})"
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.gnu_get_libc_version.restype = ctypes.c_char_p
+        version = libc.gnu_get_libc_version().decode()
+    except (OSError, AttributeError):
+        return "malloc: unchanged (not glibc)"
+    refused = [name for name, (code, value) in MALLOC_REUSE.items() if libc.mallopt(code, value) != 1]
+    if refused:
+        return f"malloc: glibc {version} refused mallopt {', '.join(refused)}; defaults kept"
+    return (f"malloc: glibc {version}, M_MMAP_THRESHOLD 32 MiB, M_TRIM_THRESHOLD 1 GiB "
+            "(freed memory reused, not returned to the OS)")
+
+
 def _die_with_parent() -> None:
     """Linux: get SIGKILL when the launching process dies, so no orphan keeps writing a run dir."""
     if not sys.platform.startswith("linux"):
@@ -344,6 +383,7 @@ def run_one(spec: RunSpec) -> dict:
     import importlib
 
     _set_threads(spec.threads)
+    malloc = reuse_freed_memory() if spec.reuse_memory else "malloc: glibc defaults"
     run_dir = Path(spec.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -362,6 +402,7 @@ def run_one(spec: RunSpec) -> dict:
             print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {' '.join(argv)}",
                   flush=True)
             print(platform_summary(), flush=True)
+            print(malloc, flush=True)
             try:
                 module.main(argv)
             except SystemExit as err:  # argparse errors
@@ -599,6 +640,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch threads per run (default 1); keep workers x threads <= cores, since "
                         "oversubscribed torch threads make every small op slow. Changes float sum order: "
                         "a run is bit-identical only to runs with the same thread count")
+    p.add_argument("--malloc-reuse", action="store_true",
+                   help="glibc: keep freed memory for reuse in each run (reuse_freed_memory): the same "
+                        "results; faster for Discrete IQNSAC on cruisecontrol, slower for IQN on CartPole")
     p.add_argument("--launcher", choices=("local", "submitit"), default="local")
     p.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -638,7 +682,7 @@ def main(argv=None) -> int:
         runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    runs = [replace(r, threads=args.threads) for r in runs]
+    runs = [replace(r, threads=args.threads, reuse_memory=args.malloc_reuse) for r in runs]
     if args.dry_run:
         for r in runs:
             state = "done" if is_done(r) else (f"at step {last_step(r.run_dir)}" if Path(r.run_dir).exists()

@@ -36,7 +36,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment import parse_assignment, parse_value  # noqa: E402  (one parser for --set in both tools)
+# Shared with experiment.py: one parser for --set, one allocator setting.
+from experiment import parse_assignment, parse_value, reuse_freed_memory  # noqa: E402
 
 DEFAULT_STORAGE = "sqlite:///results/tune.db"
 
@@ -335,6 +336,8 @@ def run_worker(args) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.malloc_reuse:
+        reuse_freed_memory()  # the same results; faster or slower by preset (experiment.reuse_freed_memory)
     optuna.logging.set_verbosity(optuna.logging.WARNING if args.quiet else optuna.logging.INFO)
     fixed = {k: parse_value(v) for k, v in args.set}
     if args.config:
@@ -385,6 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-s", type=int, default=60, help="trial heartbeat (stale trials fail; 0: off)")
     p.add_argument("--grace-s", type=int, default=None, help="heartbeat age that marks a trial failed")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--malloc-reuse", action="store_true",
+                   help="glibc: keep freed memory for reuse in each worker (as experiment.py --malloc-reuse)")
     p.add_argument("--quiet", action="store_true", help="optuna warnings only")
     return p
 

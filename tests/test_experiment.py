@@ -194,6 +194,7 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
         launches = [i for i, line in enumerate(lines) if line.startswith("--- ")]
         assert len(launches) == len(launches_at_kill[d]) + (d in interrupted), lines
         assert all(lines[i + 1] == experiment.platform_summary() for i in launches), lines
+        assert all(lines[i + 2] == "malloc: glibc defaults" for i in launches), lines
 
     # 4. a third launch skips everything and touches nothing
     mtimes = [(d / "episodes.csv").stat().st_mtime_ns for d in dirs]
@@ -218,17 +219,61 @@ def test_platform_line_names_what_decides_the_last_bits():
     assert all(kernel in line for kernel in kernels), (kernels, line)
 
 
+MALLOC_PROBE = """
+import resource, sys
+import torch
+torch.set_num_threads(1)
+if sys.argv[1] == "reuse":
+    sys.path.insert(0, "scripts")
+    import experiment
+    print(experiment.reuse_freed_memory())
+torch.manual_seed(0)
+nn = torch.nn
+net = nn.Sequential(nn.Linear(64, 512), nn.ReLU(), nn.Linear(512, 512), nn.ReLU(), nn.Linear(512, 7))
+x = torch.randn(2560, 64)  # batch 256 x 10 taus, as Discrete IQNSAC's critic on cruise control
+for step in range(75):  # forward and backward: 5 MiB activations and gradients, freed after each step
+    if step == 50:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    net(x).square().mean().backward()
+usage = resource.getrusage(resource.RUSAGE_SELF)
+print(usage.ru_minflt - before, usage.ru_maxrss)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
+    faults, peak = {}, {}
+    for mode in ("default", "reuse"):
+        proc = subprocess.run([sys.executable, "-c", MALLOC_PROBE, mode], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120, check=True)
+        faults[mode], peak[mode] = map(int, proc.stdout.split()[-2:])
+        if mode == "reuse":
+            assert proc.stdout.startswith("malloc: glibc ") and "M_TRIM_THRESHOLD 1 GiB" in proc.stdout
+    tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
+    # glibc's defaults hand freed activations back to the OS, and every step faults them in again
+    # (measured over steps 51-75: 16,000-88,000 faults). Kept for reuse, the heap grows over the first
+    # steps, then stops: steps 51-75 fault in at most about one activation (measured: 0 or 1280 faults).
+    assert faults["default"] > 25 * tensor_pages // 4, faults
+    assert faults["reuse"] <= 2 * tensor_pages and 5 * faults["reuse"] < faults["default"], faults
+    # about the same peak memory (measured: 286-302 MB with the defaults, 297-318 MB kept for reuse)
+    assert peak["reuse"] < peak["default"] + 64 * 1024, peak  # ru_maxrss: KiB
+
+
 def test_threads_reach_the_agent_cli_and_bad_counts_are_refused(tmp_path):
     cmd = [sys.executable, str(SCRIPT), "--name", "thr", "--results", str(tmp_path), "--algos", "dqn",
            "--envs", "cartpole", "--total-steps", "300", "--checkpoint-every", "100", "--eval-episodes", "1",
            "--no-progress", *TINY]
-    proc = subprocess.run([*cmd, "--workers", "1", "--threads", "2"], timeout=300, cwd=ROOT,
-                          capture_output=True, text=True)
+    proc = subprocess.run([*cmd, "--workers", "1", "--threads", "2", "--malloc-reuse"], timeout=300,
+                          cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     run_dir = tmp_path / "thr" / "cartpole" / "dqn" / "seed0"
-    launch = next(line for line in (run_dir / "run.log").read_text().splitlines() if line.startswith("--- "))
-    assert launch.endswith("--threads 2 --no-progress"), launch
-    assert "threads" not in json.loads((run_dir / "spec.json").read_text())  # per launch: run.log has it
+    lines = (run_dir / "run.log").read_text().splitlines()
+    launch = next(i for i, line in enumerate(lines) if line.startswith("--- "))
+    assert lines[launch].endswith("--threads 2 --no-progress"), lines[launch]
+    assert lines[launch + 2].startswith("malloc: glibc ") and "freed memory reused" in lines[launch + 2] \
+        or not sys.platform.startswith("linux"), lines
+    spec = json.loads((run_dir / "spec.json").read_text())
+    assert "threads" not in spec and "reuse_memory" not in spec  # per launch: run.log has them
     assert (run_dir / "done.json").exists()
     # More threads than cores in all: a warning (the finished run is skipped, nothing is retrained).
     cores = os.cpu_count() or 1
