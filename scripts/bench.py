@@ -189,13 +189,10 @@ def main(argv=None) -> None:
                              "(experiment.reuse_freed_memory, as experiment.py --malloc-reuse)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    malloc = "malloc: glibc defaults"
-    if args.malloc == "reuse":
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from experiment import reuse_freed_memory
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from experiment import MALLOC_DEFAULTS, reuse_freed_memory
 
-        malloc = reuse_freed_memory()
-    print(malloc, flush=True)
+    print(reuse_freed_memory() if args.malloc == "reuse" else MALLOC_DEFAULTS, flush=True)
     ours, theirs, env_name = PAIRS[args.pair](args.steps)
     rates = {"dsac": [], "sb3": []}
     for rep in range(args.repeats):

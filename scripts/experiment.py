@@ -322,8 +322,9 @@ def _set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-# mallopt's option codes (malloc.h) and the values `reuse_freed_memory` sets
+# mallopt's option codes (malloc.h) and the values `reuse_freed_memory` sets; the run.log line without it
 MALLOC_REUSE = {"M_MMAP_THRESHOLD": (-3, 32 << 20), "M_TRIM_THRESHOLD": (-1, 1 << 30)}
+MALLOC_DEFAULTS = "malloc: glibc defaults"
 
 
 def reuse_freed_memory() -> str:
@@ -333,11 +334,11 @@ def reuse_freed_memory() -> str:
     By default glibc serves a large allocation with a fresh mmap (above an adaptive threshold) and gives
     heap memory back at free() once more than the trim threshold is free at the top. Every update then
     allocates its activations and gradients again on fresh pages, and each first touch of a page is a
-    page fault in which the kernel zeroes it. M_MMAP_THRESHOLD = 32 MiB (glibc's cap for that option) and
-    M_TRIM_THRESHOLD = 1 GiB keep the freed memory in the heap, where the next update reuses it; the same
-    as starting python with MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824. The
-    process keeps its peak heap, which every update reaches anyway. Float results are unchanged (torch
-    aligns every tensor to 64 bytes either way).
+    page fault in which the kernel zeroes it. M_MMAP_THRESHOLD = 32 MiB (the upper bound of glibc's
+    adaptive threshold) and M_TRIM_THRESHOLD = 1 GiB keep the freed memory in the heap, where the next
+    update reuses it; the same as starting python with MALLOC_MMAP_THRESHOLD_=33554432
+    MALLOC_TRIM_THRESHOLD_=1073741824. The process keeps its peak heap, which every update reaches anyway.
+    Float results are unchanged (torch aligns every tensor to 64 bytes either way).
 
     Opt-in (`--malloc-reuse`), because it is not faster everywhere: measured with scripts/bench.py,
     Discrete IQNSAC on cruisecontrol (5 MiB activations) gained and IQN on CartPole lost; the figures are
@@ -355,7 +356,7 @@ def reuse_freed_memory() -> str:
         return "malloc: unchanged (not glibc)"
     refused = [name for name, (code, value) in MALLOC_REUSE.items() if libc.mallopt(code, value) != 1]
     if refused:
-        return f"malloc: glibc {version} refused mallopt {', '.join(refused)}; defaults kept"
+        return f"malloc: glibc {version} refused mallopt {', '.join(refused)} (the others are set)"
     return (f"malloc: glibc {version}, M_MMAP_THRESHOLD 32 MiB, M_TRIM_THRESHOLD 1 GiB "
             "(freed memory reused, not returned to the OS)")
 
@@ -383,7 +384,7 @@ def run_one(spec: RunSpec) -> dict:
     import importlib
 
     _set_threads(spec.threads)
-    malloc = reuse_freed_memory() if spec.reuse_memory else "malloc: glibc defaults"
+    malloc = reuse_freed_memory() if spec.reuse_memory else MALLOC_DEFAULTS
     run_dir = Path(spec.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.time()

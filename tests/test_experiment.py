@@ -194,7 +194,8 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
         launches = [i for i, line in enumerate(lines) if line.startswith("--- ")]
         assert len(launches) == len(launches_at_kill[d]) + (d in interrupted), lines
         assert all(lines[i + 1] == experiment.platform_summary() for i in launches), lines
-        assert all(lines[i + 2] == "malloc: glibc defaults" for i in launches), lines
+        assert experiment.MALLOC_DEFAULTS == "malloc: glibc defaults"
+        assert all(lines[i + 2] == experiment.MALLOC_DEFAULTS for i in launches), lines
 
     # 4. a third launch skips everything and touches nothing
     mtimes = [(d / "episodes.csv").stat().st_mtime_ns for d in dirs]
