@@ -6,7 +6,7 @@ ours, SB3, ...) in one invocation, so both see the same machine load; the ratio 
     python scripts/bench.py --pair dqn --steps 5000 --repeats 3 --threads 1
 
 Each pair maps a dsac agent and its config to the SB3 / sb3-contrib class and the equivalent keyword
-arguments. New agents add a pair in `PAIRS`.
+arguments. New agents add a pair in `PAIRS`; tests/test_bench.py checks that the two sides match.
 """
 
 from __future__ import annotations
@@ -82,8 +82,6 @@ def sac_pair(steps: int, precision: str = "fp32"):
     """SAC, pendulum preset (SB3's usual settings, 256-256 nets, batch 256), against SB3 SAC.
 
     Both start the gradient steps at step 256 (dsac's buffer samples a batch only once it holds one)."""
-    import math
-
     from stable_baselines3 import SAC as SB3SAC
 
     from dsac import SAC
@@ -101,8 +99,7 @@ def sac_pair(steps: int, precision: str = "fp32"):
             device="cpu", verbose=0,
         )
 
-    assert math.isclose(SAC("pendulum").target_entropy - math.log(2.0), -1.0)  # the same target on [-1, 1]
-    return ours, theirs, "Pendulum-v1"
+    return ours, theirs, "Pendulum-v1"  # the same target entropy: tests/test_bench.py
 
 
 def sac_bf16_pair(steps: int):

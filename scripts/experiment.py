@@ -19,17 +19,16 @@ Examples:
     # the same from a file (TOML or JSON, see `load_grid_file`), Slurm through submitit
     python scripts/experiment.py --file stability.toml --launcher submitit --slurm-partition cpu
 
-Nothing is lost. A run with `done.json` for at least the requested steps is skipped; any other run is
-handed to the agent CLI, which resumes from `checkpoint.pt` when there is one. Kill this command at any
-moment (Ctrl-C, `kill -9`, a node going down) and re-run it: what finished is skipped, what was
-interrupted continues from its last periodic checkpoint. Because the periodic checkpoints are taken at
-episode boundaries and resume bit-identically (the agent contract), the re-run's `episodes.csv` equals
-an uninterrupted run's in the `step`, `return` and `length` columns, row for row (the `time` column is
-wall-clock and differs), and so does `metrics.csv` except its wall-clock columns (`time`, `steps_per_s`):
-the checkpoint holds the update statistics that wait for the next metrics row. Re-running
-with a larger `--total-steps` extends finished runs from their final checkpoint, which was taken
-mid-episode: that episode is dropped and a new one starts, so an extended run is NOT identical to a run
-launched with the larger total from the start.
+Nothing is lost. A run with `done.json` for at least the requested steps is skipped; any other run is handed
+to the agent CLI, which resumes from `checkpoint.pt` when there is one. Kill this command at any moment
+(Ctrl-C, `kill -INT` or `kill -9` of this process, a node going down) and re-run it: what finished is skipped,
+what was interrupted continues from its last periodic checkpoint. Because the periodic checkpoints are taken
+at episode boundaries and resume bit-identically (the agent contract), the re-run's `episodes.csv` equals an
+uninterrupted run's in the `step`, `return` and `length` columns, row for row (the `time` column is wall-clock
+and differs), and so does `metrics.csv` except its wall-clock columns (`time`, `steps_per_s`): the checkpoint
+holds the update statistics that wait for the next metrics row. Re-running with a larger `--total-steps`
+extends finished runs from their final checkpoint, which was taken mid-episode: that episode is dropped and a
+new one starts, so an extended run is NOT identical to a run launched with the larger total from the start.
 
 `--threads N` gives each run N torch threads (default 1); a run with N threads equals, bit for bit, only
 runs with N threads, since the thread count changes the order of float sums.
@@ -361,7 +360,7 @@ def reuse_freed_memory() -> str:
             "(freed memory reused, not returned to the OS)")
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Linux: get SIGKILL when the launching process dies, so no orphan keeps writing a run dir."""
     if not sys.platform.startswith("linux"):
         return
@@ -441,7 +440,29 @@ def local_executor(workers: int) -> cf.Executor:
     torch threads, `RunSpec.threads`), a fresh process per run (a run's global state never leaks into the
     next)."""
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_die_with_parent, max_tasks_per_child=1)
+                                  initializer=die_with_parent, max_tasks_per_child=1)
+
+
+def interrupt_workers(workers: list, grace_s: float = 5.0) -> None:
+    """Stop a local pool's worker processes after the launcher got SIGINT.
+
+    Ctrl-C in a terminal signals the whole process group, so the workers stop by themselves, each run at
+    its last checkpoint. `kill -INT <launcher>` reaches the launcher only, and without this its exit
+    would wait for the running runs to finish (hours). So: wait `grace_s` for the workers, pass SIGINT on
+    to those still running, wait again, then SIGKILL what is left. Each run resumes from its checkpoint
+    either way (checkpoints are written atomically)."""
+    import signal
+
+    for attempt in (None, signal.SIGINT, signal.SIGKILL):
+        alive = [proc for proc in workers if proc.is_alive()]
+        if not alive:
+            return
+        for proc in alive if attempt is not None else ():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, attempt)
+        deadline = time.monotonic() + grace_s
+        for proc in alive:
+            proc.join(max(0.0, deadline - time.monotonic()))
 
 
 class SubmititExecutor:
@@ -609,7 +630,12 @@ def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = 
     except KeyboardInterrupt:
         bar.write("experiment: interrupted; re-run the same command to continue (finished runs are skipped, "
                   "the others resume from their last checkpoint)")
-        executor.shutdown(wait=False, cancel_futures=True)
+        for future in pending:
+            future.cancel()  # the runs not started yet
+        # A local pool's workers first, so its shutdown finds them gone. (shutdown(wait=False) before would
+        # drop the pool's process table, which its manager thread still reads as each worker exits.)
+        interrupt_workers(list((getattr(executor, "_processes", None) or {}).values()))
+        executor.shutdown(wait=True, cancel_futures=True)
         raise
     finally:
         bar.close()

@@ -14,7 +14,8 @@ any RDB URL that optuna accepts, e.g. postgresql://..., for workers on many mach
 command several times (or pass `--workers N`): each process runs `--n-trials` more trials of the shared
 study. A crashed or killed worker loses only its running trial: re-run the command to go on (the study
 is loaded, its finished trials kept); the dead worker's trial is marked FAIL once its heartbeat is older
-than `--grace-s` and is retried once by a later worker.
+than `--grace-s` and is retried once by a later worker. The workers of `--workers N` stop with their
+command: Ctrl-C or `kill -INT` marks their running trials FAIL, and they die with it (Linux) if it is killed.
 
 After every finished trial, the best configuration so far is written to
 `results/tune/<study>/best.json`: only config fields (tuples as JSON lists, without `seed`), which every
@@ -36,8 +37,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-# Shared with experiment.py: one parser for --set, one allocator setting.
-from experiment import parse_assignment, parse_value, reuse_freed_memory  # noqa: E402
+# Shared with experiment.py: one parser for --set, one allocator setting, one way to stop workers.
+from experiment import (  # noqa: E402
+    die_with_parent,
+    interrupt_workers,
+    parse_assignment,
+    parse_value,
+    reuse_freed_memory,
+)
 
 DEFAULT_STORAGE = "sqlite:///results/tune.db"
 
@@ -336,8 +343,8 @@ def run_worker(args) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    if args.malloc_reuse:
-        reuse_freed_memory()  # the same results; faster or slower by preset (experiment.reuse_freed_memory)
+    if args.malloc_reuse:  # the same results; faster or slower by preset (experiment.reuse_freed_memory)
+        print(f"tune: worker {os.getpid()}: {reuse_freed_memory()}", flush=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING if args.quiet else optuna.logging.INFO)
     fixed = {k: parse_value(v) for k, v in args.set}
     if args.config:
@@ -355,6 +362,11 @@ def run_worker(args) -> None:
     if path:
         print(f"tune: best trial {study.best_trial.number}: value {study.best_value:.4g}; config {path}")
 
+
+def spawned_worker(args) -> None:
+    """A worker started by `--workers N`: it dies with this command (Linux), as experiment.py's do."""
+    die_with_parent()
+    run_worker(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -400,11 +412,17 @@ def main(argv=None) -> int:
         run_worker(args)
         return 0
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=run_worker, args=(args,)) for _ in range(args.workers)]
+    procs = [ctx.Process(target=spawned_worker, args=(args,)) for _ in range(args.workers)]
     for proc in procs:
         proc.start()
-    for proc in procs:
-        proc.join()
+    try:
+        for proc in procs:
+            proc.join()
+    except KeyboardInterrupt:  # Ctrl-C stops the workers too; `kill -INT <this pid>` must pass it on
+        print("tune: interrupted; the running trials are marked FAIL, re-run the command to go on",
+              file=sys.stderr, flush=True)
+        interrupt_workers(procs)
+        return 130
     return max(abs(proc.exitcode or 0) for proc in procs)
 
 

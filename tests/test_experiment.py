@@ -143,6 +143,20 @@ def launch_lines(run_dir: Path) -> list[str]:
     return [line for line in log.read_text().splitlines() if line.startswith("--- ")] if log.exists() else []
 
 
+def assert_unlocked(dirs: list[Path]) -> None:
+    """No process holds a run dir's lock (10 s to let go)."""
+    for d in dirs:
+        with open(d / ".lock", "w") as lock:
+            for _ in range(200):
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    time.sleep(0.05)
+            else:
+                pytest.fail(f"a worker of the stopped experiment still holds {d}")
+
+
 def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     # 1. the reference: an uninterrupted experiment
     subprocess.run(command(tmp_path, "ref"), check=True, timeout=300, cwd=ROOT)
@@ -164,16 +178,7 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     # its workers die with it (PR_SET_PDEATHSIG): each run dir's lock is free again
-    for d in dirs:
-        with open(d / ".lock", "w") as lock:
-            for _ in range(200):
-                try:
-                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    time.sleep(0.05)
-            else:
-                pytest.fail(f"a worker of the killed experiment still holds {d}")
+    assert_unlocked(dirs)
     interrupted = [d for d in dirs if not (d / "done.json").exists()]
     assert interrupted, "no run was interrupted"
     partial_steps = {d: experiment.last_step(d) for d in interrupted}
@@ -203,6 +208,55 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
                          text=True).stdout
     assert "0 runs done, 2 skipped" in out
     assert [(d / "episodes.csv").stat().st_mtime_ns for d in dirs] == mtimes
+
+
+def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
+    """`kill -INT <launcher>` (not Ctrl-C, which signals the whole process group) ends the experiment
+    within seconds, not when its running runs finish; a re-run resumes them from their checkpoints."""
+    long_run = ["--total-steps", "1000000"]  # hours for these tiny runs: only a stop ends them
+    proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    dirs = run_dirs(tmp_path, "int")
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            if all((d / "checkpoint.pt").exists() for d in dirs):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the launcher ended early: " + proc.stdout.read()
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:  # the launcher hangs: kill it (its workers die with it) and fail above
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 130, out
+    assert "experiment: interrupted" in out and "Traceback" not in out, out
+    assert_unlocked(dirs)
+    assert not any((d / "done.json").exists() for d in dirs)
+    steps = {d: experiment.last_step(d) for d in dirs}
+    time.sleep(1.0)  # a worker that survived the launcher would keep adding episodes
+    assert {d: experiment.last_step(d) for d in dirs} == steps
+    # a re-run resumes both runs from their checkpoints; stopped the same way, it logs that it did
+    # (a worker's stdout goes to run.log in blocks, written when its run ends)
+    proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            if all(experiment.last_step(d) > steps[d] for d in dirs):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the re-run ended early: " + proc.stdout.read()
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 130, out
+    assert "Traceback" not in out, out
+    assert all("resuming" in (d / "run.log").read_text() for d in dirs)
 
 
 def test_platform_line_names_what_decides_the_last_bits():

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -170,6 +172,68 @@ def test_a_killed_worker_is_resumed(tmp_path):
     assert trials[1].state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
     assert trials[1].params == trials[0].params  # the failed trial's parameters, tried again
     assert len(trials) == 2
+
+
+def running_process(pid: int, wait_s: float = 5.0) -> bool:
+    """Whether `pid` is still a live process after up to `wait_s` (a zombie, dead but not reaped, is not)."""
+    import time
+
+    deadline = time.time() + wait_s
+    while True:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        stat = Path(f"/proc/{pid}/stat")
+        with contextlib.suppress(OSError):
+            if stat.read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                return False
+        if time.time() > deadline:
+            return True
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_stopping_the_launcher_stops_its_workers(tmp_path, sig):
+    """`tune.py --workers 2 --malloc-reuse`: each worker logs its allocator line. `kill -INT <launcher>`
+    alone (Ctrl-C would signal every worker too) ends the command within seconds, its two running trials
+    marked FAIL; after `kill -9 <launcher>` no worker outlives it (they would train for hours)."""
+    import platform
+    import signal
+    import time
+
+    storage = f"sqlite:///{tmp_path / 'int.db'}"
+    cmd = command(storage, tmp_path / "out", 1, "--workers", "2", "--malloc-reuse")
+    cmd[cmd.index("--total-steps") + 1] = "1000000"  # hours: only a stop ends these trials
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 120
+        running = []
+        while time.time() < deadline and len(running) < 2 and proc.poll() is None:
+            time.sleep(0.2)
+            try:
+                study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+                running = study.get_trials(states=(optuna.trial.TrialState.RUNNING,))
+            except Exception:  # noqa: BLE001 - the study is not created yet
+                pass
+        assert len(running) == 2, "the workers never ran two trials"
+        proc.send_signal(getattr(signal, sig))
+        out, _ = proc.communicate(timeout=60)  # the workers hold the pipe open while they live
+    finally:
+        if proc.poll() is None:  # it hangs: kill it, fail above
+            proc.kill()
+            proc.communicate(timeout=30)
+    malloc_lines = [line for line in out.splitlines() if line.startswith("tune: worker ")]
+    assert len(malloc_lines) == 2, out
+    if sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc":
+        assert all("M_MMAP_THRESHOLD 32 MiB" in line for line in malloc_lines), malloc_lines
+    for line in malloc_lines:  # "tune: worker <pid>: malloc: ..."
+        assert not running_process(int(line.split()[2].rstrip(":"))), line
+    if sig == "SIGINT":
+        assert proc.returncode == 130, out
+        assert "tune: interrupted" in out, out
+        states = [t.state for t in optuna.load_study(study_name="dqn-cartpole", storage=storage).trials]
+        assert states == [optuna.trial.TrialState.FAIL] * 2, states
 
 
 @pytest.mark.parametrize("algo", sorted(tune.SEARCH_SPACES))
