@@ -450,7 +450,9 @@ def interrupt_workers(workers: list, grace_s: float = 5.0) -> None:
     its last checkpoint. `kill -INT <launcher>` reaches the launcher only, and without this its exit
     would wait for the running runs to finish (hours). So: wait `grace_s` for the workers, pass SIGINT on
     to those still running, wait again, then SIGKILL what is left. Each run resumes from its checkpoint
-    either way (checkpoints are written atomically)."""
+    either way (checkpoints are written atomically). A launcher started as a shell's background job
+    (`nohup ... &`) ignores SIGINT, as any program there does: stop it with `kill` (SIGTERM), and its
+    workers die with it (`die_with_parent`)."""
     import signal
 
     for attempt in (None, signal.SIGINT, signal.SIGKILL):

@@ -210,12 +210,18 @@ def test_killed_experiment_resumes_to_the_uninterrupted_results(tmp_path):
     assert [(d / "episodes.csv").stat().st_mtime_ns for d in dirs] == mtimes
 
 
+def sigint_as_in_a_terminal() -> None:
+    """preexec_fn: SIGINT back to its default. A shell's background job (`cmd &`, as under `nohup`)
+    starts with SIGINT ignored, and so would the launcher started from it: `kill -INT` would do nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
     """`kill -INT <launcher>` (not Ctrl-C, which signals the whole process group) ends the experiment
     within seconds, not when its running runs finish; a re-run resumes them from their checkpoints."""
     long_run = ["--total-steps", "1000000"]  # hours for these tiny runs: only a stop ends them
     proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=sigint_as_in_a_terminal)
     dirs = run_dirs(tmp_path, "int")
     try:
         deadline = time.time() + 240
@@ -240,7 +246,7 @@ def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
     # a re-run resumes both runs from their checkpoints; stopped the same way, it logs that it did
     # (a worker's stdout goes to run.log in blocks, written when its run ends)
     proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=sigint_as_in_a_terminal)
     try:
         deadline = time.time() + 240
         while time.time() < deadline and proc.poll() is None:

@@ -205,7 +205,9 @@ def test_stopping_the_launcher_stops_its_workers(tmp_path, sig):
     storage = f"sqlite:///{tmp_path / 'int.db'}"
     cmd = command(storage, tmp_path / "out", 1, "--workers", "2", "--malloc-reuse")
     cmd[cmd.index("--total-steps") + 1] = "1000000"  # hours: only a stop ends these trials
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # SIGINT as in a terminal: a shell's background job (`cmd &`, as under nohup) would ignore it
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 120
         running = []
