@@ -216,27 +216,32 @@ def sigint_as_in_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
-    """`kill -INT <launcher>` (not Ctrl-C, which signals the whole process group) ends the experiment
-    within seconds, not when its running runs finish; a re-run resumes them from their checkpoints."""
-    long_run = ["--total-steps", "1000000"]  # hours for these tiny runs: only a stop ends them
-    proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, preexec_fn=sigint_as_in_a_terminal)
-    dirs = run_dirs(tmp_path, "int")
+def interrupt_when(cmd: list[str], ready, what: str) -> tuple[int, str]:
+    """Start `cmd`, wait until `ready()` (at most 240 s), send SIGINT to it alone: (exit code, output).
+    Its exit must come within 60 s; if not, it is killed (its workers die with it) and this fails."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=sigint_as_in_a_terminal)
     try:
         deadline = time.time() + 240
-        while time.time() < deadline and proc.poll() is None:
-            if all((d / "checkpoint.pt").exists() for d in dirs):
-                break
+        while time.time() < deadline and proc.poll() is None and not ready():
             time.sleep(0.05)
-        assert proc.poll() is None, "the launcher ended early: " + proc.stdout.read()
+        assert proc.poll() is None, f"the {what} ended early: " + proc.stdout.read()
         os.kill(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:  # the launcher hangs: kill it (its workers die with it) and fail above
+        if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=30)
-    assert proc.returncode == 130, out
+    return proc.returncode, out
+
+
+def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
+    """`kill -INT <launcher>` (not Ctrl-C, which signals the whole process group) ends the experiment
+    within seconds, not when its running runs finish; a re-run resumes them from their checkpoints."""
+    cmd = command(tmp_path, "int", "--total-steps", "1000000")  # hours for these tiny runs
+    dirs = run_dirs(tmp_path, "int")
+    code, out = interrupt_when(cmd, lambda: all((d / "checkpoint.pt").exists() for d in dirs), "launcher")
+    assert code == 130, out
     assert "experiment: interrupted" in out and "Traceback" not in out, out
     assert_unlocked(dirs)
     assert not any((d / "done.json").exists() for d in dirs)
@@ -245,23 +250,8 @@ def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
     assert {d: experiment.last_step(d) for d in dirs} == steps
     # a re-run resumes both runs from their checkpoints; stopped the same way, it logs that it did
     # (a worker's stdout goes to run.log in blocks, written when its run ends)
-    proc = subprocess.Popen(command(tmp_path, "int", *long_run), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, preexec_fn=sigint_as_in_a_terminal)
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline and proc.poll() is None:
-            if all(experiment.last_step(d) > steps[d] for d in dirs):
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, "the re-run ended early: " + proc.stdout.read()
-        os.kill(proc.pid, signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
-    assert proc.returncode == 130, out
-    assert "Traceback" not in out, out
+    code, out = interrupt_when(cmd, lambda: all(experiment.last_step(d) > steps[d] for d in dirs), "re-run")
+    assert code == 130 and "Traceback" not in out, out
     assert all("resuming" in (d / "run.log").read_text() for d in dirs)
 
 

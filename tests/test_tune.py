@@ -140,6 +140,22 @@ def test_best_json_is_accepted_by_the_agent_cli(two_worker_study, tmp_path):
         assert config[key] == value, key
 
 
+def running_trials(storage: str, n: int, proc, timeout_s: float = 120.0) -> int:
+    """Wait (while `proc` lives, at most `timeout_s`) for `n` RUNNING trials in the study; how many it has."""
+    import time
+
+    deadline = time.time() + timeout_s
+    running = []
+    while time.time() < deadline and len(running) < n and proc.poll() is None:
+        time.sleep(0.2)
+        try:
+            study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
+            running = study.get_trials(states=(optuna.trial.TrialState.RUNNING,))
+        except Exception:  # noqa: BLE001 - the study is not created yet
+            pass
+    return len(running)
+
+
 def test_a_killed_worker_is_resumed(tmp_path):
     """SIGKILL a worker mid-trial: the next worker marks the stale trial FAIL and reruns its parameters."""
     import signal
@@ -150,16 +166,7 @@ def test_a_killed_worker_is_resumed(tmp_path):
     long_trial = command(storage, tmp_path / "out", 1, *beat)
     long_trial[long_trial.index("--total-steps") + 1] = "1000000"
     proc = subprocess.Popen(long_trial, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    running = []
-    while time.time() < deadline and not running:
-        time.sleep(0.2)
-        try:
-            study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
-            running = study.get_trials(states=(optuna.trial.TrialState.RUNNING,))
-        except Exception:  # noqa: BLE001 - the study is not created yet
-            pass
-    assert running, "the worker never started a trial"
+    assert running_trials(storage, 1, proc) == 1, "the worker never started a trial"
     time.sleep(1.5)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
@@ -200,7 +207,6 @@ def test_stopping_the_launcher_stops_its_workers(tmp_path, sig):
     marked FAIL; after `kill -9 <launcher>` no worker outlives it (they would train for hours)."""
     import platform
     import signal
-    import time
 
     storage = f"sqlite:///{tmp_path / 'int.db'}"
     cmd = command(storage, tmp_path / "out", 1, "--workers", "2", "--malloc-reuse")
@@ -209,16 +215,7 @@ def test_stopping_the_launcher_stops_its_workers(tmp_path, sig):
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        deadline = time.time() + 120
-        running = []
-        while time.time() < deadline and len(running) < 2 and proc.poll() is None:
-            time.sleep(0.2)
-            try:
-                study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
-                running = study.get_trials(states=(optuna.trial.TrialState.RUNNING,))
-            except Exception:  # noqa: BLE001 - the study is not created yet
-                pass
-        assert len(running) == 2, "the workers never ran two trials"
+        assert running_trials(storage, 2, proc) == 2, "the workers never ran two trials"
         proc.send_signal(getattr(signal, sig))
         out, _ = proc.communicate(timeout=60)  # the workers hold the pipe open while they live
     finally:
