@@ -397,7 +397,8 @@ def run_one(spec: RunSpec) -> dict:
                 "--checkpoint-every", str(spec.checkpoint_every), "--config", str(run_dir / "overrides.json"),
                 "--eval-episodes", str(spec.eval_episodes), "--threads", str(spec.threads), "--no-progress"]
         module = importlib.import_module(f"dsac.{spec.algo}")
-        with open(run_dir / "run.log", "a") as log, contextlib.redirect_stdout(log), \
+        # line-buffered: what the agent prints (e.g. "resuming ... from step N") is in run.log at once
+        with open(run_dir / "run.log", "a", buffering=1) as log, contextlib.redirect_stdout(log), \
                 contextlib.redirect_stderr(log):
             print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {' '.join(argv)}",
                   flush=True)

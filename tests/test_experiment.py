@@ -226,6 +226,7 @@ def interrupt_when(cmd: list[str], ready, what: str) -> tuple[int, str]:
         while time.time() < deadline and proc.poll() is None and not ready():
             time.sleep(0.05)
         assert proc.poll() is None, f"the {what} ended early: " + proc.stdout.read()
+        assert ready(), f"the {what} never got ready"
         os.kill(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
@@ -248,11 +249,13 @@ def test_sigint_to_the_launcher_alone_stops_its_workers(tmp_path):
     steps = {d: experiment.last_step(d) for d in dirs}
     time.sleep(1.0)  # a worker that survived the launcher would keep adding episodes
     assert {d: experiment.last_step(d) for d in dirs} == steps
-    # a re-run resumes both runs from their checkpoints; stopped the same way, it logs that it did
-    # (a worker's stdout goes to run.log in blocks, written when its run ends)
-    code, out = interrupt_when(cmd, lambda: all(experiment.last_step(d) > steps[d] for d in dirs), "re-run")
+    # a re-run resumes both runs from their checkpoints, and says so in run.log at once (line-buffered)
+    def resumed() -> bool:
+        return all(experiment.last_step(d) > steps[d] and "resuming" in (d / "run.log").read_text()
+                   for d in dirs)
+
+    code, out = interrupt_when(cmd, resumed, "re-run")
     assert code == 130 and "Traceback" not in out, out
-    assert all("resuming" in (d / "run.log").read_text() for d in dirs)
 
 
 def test_platform_line_names_what_decides_the_last_bits():
