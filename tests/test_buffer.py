@@ -52,12 +52,12 @@ def test_box_actions():
         buf.add(np.zeros(3), [0.5], 0.0, np.ones(3), False)
 
 
-def test_state_round_trip_gives_identical_next_sample():
+def test_state_round_trip_gives_identical_next_sample(tmp_path):
     buf = filled(capacity=6, n=9, seed=3)
     buf.sample(4)  # advance the generator
     state = buf.state_dict()
-    torch.save(state, "/tmp/_buf_state.pt")
-    state = torch.load("/tmp/_buf_state.pt", weights_only=True)
+    torch.save(state, tmp_path / "buffer.pt")
+    state = torch.load(tmp_path / "buffer.pt", weights_only=True)
     other = ReplayBuffer(6, (2,), n_actions=3, seed=99)
     other.load_state_dict(state)
     assert (len(other), other.pos) == (len(buf), buf.pos)

@@ -78,15 +78,16 @@ def test_target_entropy_default_ratio_and_validation():
 
 
 def test_default_alpha_does_not_blow_up():
-    """Christodoulou's 0.98 log|A| drives alpha up by orders of magnitude; the default ratio 0.5 does not."""
+    """Christodoulou's 0.98 log|A| drives alpha up 20-fold in 1000 steps; the default ratio 0.5 does not."""
 
-    def alphas(**extra):
-        agent = DiscreteSAC("CartPole-v1", seed=0, learning_starts=200, batch_size=64, alpha_lr=3e-3, **extra)
-        return [agent.learn(500).alpha for _ in range(4)]
+    def alphas(**extra):  # alpha after 250, 500, 750 and 1000 steps; 32-wide nets keep the test short
+        agent = DiscreteSAC("CartPole-v1", seed=0, learning_starts=200, batch_size=64, alpha_lr=3e-3,
+                            actor_hidden_sizes=(32, 32), critic_hidden_sizes=(32, 32), **extra)
+        return [agent.learn(250).alpha for _ in range(4)]
 
     high, default = alphas(target_entropy_ratio=0.98), alphas()
     assert high[-1] > 20 * 0.12, high  # alpha started at 0.12
-    assert max(default) < 2.0, default
+    assert max(default) < 1.0, default
 
 
 def test_presets_and_defaults():

@@ -111,6 +111,7 @@ def two_worker_study(tmp_path_factory):
     return storage, out, outputs
 
 
+@pytest.mark.xdist_group("two_worker_study")  # one pytest-xdist worker builds the study once
 def test_two_workers_share_one_study_without_duplicates(two_worker_study):
     storage, out, _ = two_worker_study
     study = optuna.load_study(study_name="dqn-cartpole", storage=storage)
@@ -128,6 +129,7 @@ def test_two_workers_share_one_study_without_duplicates(two_worker_study):
     assert sorted(t.number for t in study.trials) == list(range(7))
 
 
+@pytest.mark.xdist_group("two_worker_study")  # one pytest-xdist worker builds the study once
 def test_best_json_is_accepted_by_the_agent_cli(two_worker_study, tmp_path):
     _, out, _ = two_worker_study
     best = json.loads((out / "best.json").read_text())
