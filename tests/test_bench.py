@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -47,6 +48,13 @@ def loop_settings(ours, theirs) -> dict:
     }
 
 
+def adam_eps(agent) -> set[float]:
+    """The epsilons of every torch optimizer of an agent (SB3's are on the model, policy, actor, critic)."""
+    parts = [agent, *(getattr(agent, name, None) for name in ("policy", "actor", "critic"))]
+    return {group["eps"] for part in parts if part is not None for value in vars(part).values()
+            if isinstance(value, torch.optim.Optimizer) for group in value.param_groups}
+
+
 def epsilon_greedy_settings(ours, theirs) -> dict:
     cfg = ours.config
     return {
@@ -58,6 +66,7 @@ def epsilon_greedy_settings(ours, theirs) -> dict:
         "hidden_sizes": (list(cfg.hidden_sizes), list(theirs.policy.net_arch)),
         "no gradient clipping": (cfg.max_grad_norm is None, theirs.max_grad_norm >= 1e10),
         "online net acts": (getattr(cfg, "act_with_target", False), False),
+        "adam eps": (adam_eps(ours), adam_eps(theirs)),  # QR-DQN: 0.01 / batch_size on both sides
     }
 
 
@@ -96,6 +105,7 @@ def sac_settings(ours, theirs) -> dict:
         "actor_hidden_sizes": (list(cfg.actor_hidden_sizes), list(theirs.policy.net_arch)),
         "critic_hidden_sizes": (list(cfg.critic_hidden_sizes), list(theirs.policy.net_arch)),
         "n_critics": (cfg.n_critics, critic.n_critics),
+        "adam eps": (adam_eps(ours), adam_eps(theirs)),
     }
 
 
