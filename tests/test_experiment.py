@@ -296,21 +296,31 @@ print(usage.ru_minflt - before, usage.ru_maxrss)
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
-    faults, peak = {}, {}
-    for mode in ("default", "reuse"):
+    tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
+
+    def probe(mode: str) -> tuple[int, int]:
+        """(page faults over steps 51-75, peak RSS in KiB) of MALLOC_PROBE in a fresh process."""
         proc = subprocess.run([sys.executable, "-c", MALLOC_PROBE, mode], cwd=ROOT, capture_output=True,
                               text=True, timeout=120, check=True)
-        faults[mode], peak[mode] = map(int, proc.stdout.split()[-2:])
         if mode == "reuse":
             assert proc.stdout.startswith("malloc: glibc ") and "M_TRIM_THRESHOLD 1 GiB" in proc.stdout
-    tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
+        faults, peak = map(int, proc.stdout.split()[-2:])
+        return faults, peak
+
     # glibc's defaults hand freed activations back to the OS, and every step faults them in again
-    # (measured over steps 51-75: 16,000-88,000 faults). Kept for reuse, the heap grows over the first
-    # steps, then stops: steps 51-75 fault in at most about one activation (measured: 0 or 1280 faults).
-    assert faults["default"] > 25 * tensor_pages // 4, faults
-    assert faults["reuse"] <= 2 * tensor_pages and 5 * faults["reuse"] < faults["default"], faults
+    # (measured over steps 51-75: 16,000-101,000 faults). Not always: glibc's adaptive mmap threshold can
+    # keep them in the heap, and one CI run measured 0. So the defaults get up to three fresh processes.
+    default = []
+    while len(default) < 3 and not any(f > 25 * tensor_pages // 4 for f, _ in default):
+        default.append(probe("default"))
+    default_faults = max(f for f, _ in default)
+    # Kept for reuse, the heap grows over the first steps, then stops: steps 51-75 fault in at most about
+    # one activation (measured: 0 or 1280 faults), in every process.
+    reuse_faults, peak_reuse = probe("reuse")
+    assert default_faults > 25 * tensor_pages // 4, default
+    assert reuse_faults <= 2 * tensor_pages and 5 * reuse_faults < default_faults, (reuse_faults, default)
     # about the same peak memory (measured: 286-302 MB with the defaults, 297-318 MB kept for reuse)
-    assert peak["reuse"] < peak["default"] + 64 * 1024, peak  # ru_maxrss: KiB
+    assert peak_reuse < max(p for _, p in default) + 64 * 1024, (peak_reuse, default)  # ru_maxrss: KiB
 
 
 def test_threads_reach_the_agent_cli_and_bad_counts_are_refused(tmp_path):
