@@ -309,9 +309,10 @@ def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
 
     # glibc's defaults hand freed activations back to the OS, and every step faults them in again
     # (measured over steps 51-75: 16,000-101,000 faults). Not always: glibc's adaptive mmap threshold can
-    # keep them in the heap, and one CI run measured 0. So the defaults get up to three fresh processes.
+    # keep them in the heap, depending on the heap's layout, and under pytest -n 2 some processes measured
+    # 0. So the defaults get up to five fresh processes, of which one must show the faults.
     default = []
-    while len(default) < 3 and not any(f > 25 * tensor_pages // 4 for f, _ in default):
+    while len(default) < 5 and not any(f > 25 * tensor_pages // 4 for f, _ in default):
         default.append(probe("default"))
     default_faults = max(f for f, _ in default)
     # Kept for reuse, the heap grows over the first steps, then stops: steps 51-75 fault in at most about
