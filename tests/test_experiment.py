@@ -297,6 +297,7 @@ print(usage.ru_minflt - before, usage.ru_maxrss)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
     tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
+    faulting = 25 * tensor_pages // 4  # a quarter of an activation per step over steps 51-75
 
     def probe(mode: str) -> tuple[int, int]:
         """(page faults over steps 51-75, peak RSS in KiB) of MALLOC_PROBE in a fresh process."""
@@ -312,13 +313,13 @@ def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
     # keep them in the heap, depending on the heap's layout, and under pytest -n 2 some processes measured
     # 0. So the defaults get up to five fresh processes, of which one must show the faults.
     default = []
-    while len(default) < 5 and not any(f > 25 * tensor_pages // 4 for f, _ in default):
+    while len(default) < 5 and not any(f > faulting for f, _ in default):
         default.append(probe("default"))
     default_faults = max(f for f, _ in default)
     # Kept for reuse, the heap grows over the first steps, then stops: steps 51-75 fault in at most about
     # one activation (measured: 0 or 1280 faults), in every process.
     reuse_faults, peak_reuse = probe("reuse")
-    assert default_faults > 25 * tensor_pages // 4, default
+    assert default_faults > faulting, default
     assert reuse_faults <= 2 * tensor_pages and 5 * reuse_faults < default_faults, (reuse_faults, default)
     # about the same peak memory (measured: 286-302 MB with the defaults, 297-318 MB kept for reuse)
     assert peak_reuse < max(p for _, p in default) + 64 * 1024, (peak_reuse, default)  # ru_maxrss: KiB
