@@ -271,6 +271,28 @@ def _variant_key(variant: str):
     return (ALGO_ORDER.index(algo) if algo in ALGO_ORDER else len(ALGO_ORDER), _natural_key(variant))
 
 
+LABEL_WIDTH = 56  # characters per line of a legend entry or tick label in the figures
+
+
+def wrap_label(text: str, width: int = LABEL_WIDTH) -> str:
+    """Break a figure label into lines of at most `width` characters, after a comma or a space (override
+    tags have no spaces: 'iqnsac [a=1,b=2]'); a piece longer than `width` keeps its own line.
+    wrap_label("ab [x=1,y=2]", 8) -> "ab [x=1,\ny=2]"."""
+    lines: list[str] = []
+    for piece in re.split(r"(?<=[, ])", text):
+        if lines and len(lines[-1]) + len(piece.rstrip()) <= width:
+            lines[-1] += piece
+        else:
+            lines.append(piece)
+    return "\n".join(line.rstrip() for line in lines if line.strip())
+
+
+def _text_inches(labels) -> tuple[float, int]:
+    """Width (inches, at 10 pt) of the longest line of the labels, and their total number of lines."""
+    lines = [line for label in labels for line in label.split("\n")]
+    return 0.075 * max((len(line) for line in lines), default=0), len(lines)
+
+
 def _n_label(counts) -> str:
     counts = sorted(set(counts))
     return f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
@@ -341,8 +363,18 @@ def curve_panels(data: EnvData, panel_by: str) -> dict[str, list[str]]:
     return panels
 
 
-def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_by: str, title: str,
-                ci: str = "bootstrap", reps: int = 2000) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write a figure as PNG and free it."""
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def curves_figure(data: EnvData, window: int, confidence: float, panel_by: str, title: str,
+                  ci: str = "bootstrap", reps: int = 2000):
+    """The thesis-style learning curves of one env: a panel per `curve_panels` entry."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -353,10 +385,13 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
     algos = list(dict.fromkeys(data.runs[v][0].algo for v in variants))
     ncols = len(panels) if len(panels) <= 3 else math.ceil(len(panels) / 2)  # 4 panels: 2 x 2
     nrows = math.ceil(len(panels) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.5 * nrows), squeeze=False, sharey=True)
+    # Constrained layout keeps tick labels, titles and a legend beside the axes out of each other's way.
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.5 * nrows), squeeze=False, sharey=True,
+                             layout="constrained")
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    legend_inches = 0.0  # width of the widest legend drawn beside its axes
     for ax, (name, members) in zip(axes.flat, panels.items(), strict=False):
         for i, variant in enumerate(members):
             if ci == "t":
@@ -371,28 +406,33 @@ def plot_curves(data: EnvData, out: Path, window: int, confidence: float, panel_
                 color, label = colors[i % len(colors)], run.tag or agent
             else:
                 color, label = colors[i % len(colors)], f"{agent} [{run.tag}]" if run.tag else agent
-            ax.plot(data.x, mean, color=color, lw=1.6, label=f"{label} (n={len(data.curves[variant])})")
+            label = wrap_label(f"{label} (n={len(data.curves[variant])})")
+            ax.plot(data.x, mean, color=color, lw=1.6, label=label)
             ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_xlabel("env steps")
         ax.set_title(name or data.env)
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=9)
+        labels = ax.get_legend_handles_labels()[1]
+        if any("\n" in label for label in labels):  # long override tags: the legend goes right of the axes
+            ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=9)
+            legend_inches = max(legend_inches, 0.9 * _text_inches(labels)[0] + 0.8)  # 9 pt, and the handles
+        else:
+            ax.legend(loc="best", fontsize=9)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     for row in axes:
         row[0].set_ylabel(f"episode return ({window}-step moving average)")
+    if legend_inches:  # a legend beside each axes widens the figure; side by side the plots narrow a little
+        plot_inches = 6.5 if ncols == 1 else 5.0
+        fig.set_size_inches(ncols * (plot_inches + legend_inches), fig.get_figheight())
     counts = [len(c) for c in data.curves.values()]
     interval = "Student t" if ci == "t" else "bootstrap"
     separator = ": " if ncols > 1 else "\n"  # one panel is too narrow for the title on one line
     fig.suptitle(f"{title}{data.env}{separator}mean and {confidence:.0%} CI ({interval}) over "
                  f"n = {_n_label(counts)} runs per curve")
-    fig.tight_layout()
-    path = out / f"curves_{data.env.replace('/', '_')}.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return fig
 
 
-def plot_aggregates(rows: list[dict], out: Path, confidence: float, title: str) -> Path:
+def aggregates_figure(rows: list[dict], confidence: float, title: str):
     """One row of panels per env: IQM per variant, P(X > Y) per comparison, each with its bootstrap CI."""
     import matplotlib
 
@@ -401,38 +441,40 @@ def plot_aggregates(rows: list[dict], out: Path, confidence: float, title: str) 
 
     has_poi = any(r["poi"] for r in rows)
     ncols = 2 if has_poi else 1
-    height = max(2.0, 0.45 * max(max(len(r["iqm"]), len(r["poi"])) for r in rows) + 1.4)
-    fig, axes = plt.subplots(len(rows), ncols, figsize=(6.2 * ncols, height * len(rows)), squeeze=False)
-    for row, ax_row in zip(rows, axes, strict=True):
-        names = [v for v, *_ in row["iqm"]]
+    iqm_labels = [[wrap_label(f"{v} (n={n})") for v, n, *_ in r["iqm"]] for r in rows]
+    poi_labels = [[wrap_label(f"{x} > {y}") for x, y, *_ in r["poi"]] for r in rows]
+    # Each panel is a plot beside its longest tick label; each row fits its labels' lines.
+    widths = [_text_inches(sum(labels, []))[0] for labels in (iqm_labels, poi_labels)]
+    plot_inches = 4.6  # wide enough for the panel titles
+    height = max(2.0, 1.6 + 0.2 * max(max(_text_inches(a)[1], _text_inches(b)[1])
+                                      for a, b in zip(iqm_labels, poi_labels, strict=True)))
+    panel_inches = [plot_inches + w for w in widths[:ncols]]
+    fig, axes = plt.subplots(len(rows), ncols, figsize=(sum(panel_inches), height * len(rows)), squeeze=False,
+                             layout="constrained", width_ratios=panel_inches)
+    for row, ax_row, labels, pair_labels in zip(rows, axes, iqm_labels, poi_labels, strict=True):
         pts = np.array([[p, lo, hi] for _, _, p, lo, hi in row["iqm"]])
-        y = np.arange(len(names))[::-1]
+        y = np.arange(len(labels))[::-1]
         ax = ax_row[0]
         ax.errorbar(pts[:, 0], y, xerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o", capsize=4)
-        ax.set_yticks(y, [f"{v} (n={n})" for v, n, *_ in row["iqm"]])
+        ax.set_yticks(y, labels)
         ax.set_xlabel("IQM of final score" + (" (min-max normalised)" if row["normalised"] else ""))
         ax.set_title(f"{row['env']}: IQM, {confidence:.0%} bootstrap CI")
         ax.grid(alpha=0.3, axis="x")
         if has_poi:
             ax = ax_row[1]
             if row["poi"]:
-                labels = [f"{x} > {yv}" for x, yv, *_ in row["poi"]]
                 pts = np.array([[p, lo, hi] for *_, p, lo, hi in row["poi"]])
-                yy = np.arange(len(labels))[::-1]
+                yy = np.arange(len(pair_labels))[::-1]
                 ax.errorbar(pts[:, 0], yy, xerr=[pts[:, 0] - pts[:, 1], pts[:, 2] - pts[:, 0]], fmt="o",
                             capsize=4, color="C1")
-                ax.set_yticks(yy, labels)
+                ax.set_yticks(yy, pair_labels)
             ax.axvline(0.5, color="grey", ls="--", lw=1)
             ax.set_xlim(-0.03, 1.03)
             ax.set_xlabel("P(X > Y)")
             ax.set_title(f"{row['env']}: probability of improvement")
             ax.grid(alpha=0.3, axis="x")
     fig.suptitle(f"{title}final performance")
-    fig.tight_layout()
-    path = out / "aggregates.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def aggregate(envs: list[EnvData], reps: int, confidence: float, extra_pairs, seed: int = 0) -> list[dict]:
@@ -564,11 +606,10 @@ def main(argv=None) -> int:
         data = analyse_env(env, [r for r in runs if r.env == env], args.window,
                            args.final_window or args.window, args.points)
         envs.append(data)
-        figure = plot_curves(data, out, args.window, args.confidence, args.panel_by, title,
-                             args.ci, args.reps)
-        print(f"wrote {figure}")
+        fig = curves_figure(data, args.window, args.confidence, args.panel_by, title, args.ci, args.reps)
+        print(f"wrote {save_figure(fig, out / ('curves_' + env.replace('/', '_') + '.png'))}")
     rows = aggregate(envs, args.reps, args.confidence, extra)
-    print(f"wrote {plot_aggregates(rows, out, args.confidence, title)}")
+    print(f"wrote {save_figure(aggregates_figure(rows, args.confidence, title), out / 'aggregates.png')}")
     (out / "summary.md").write_text(markdown(rows, envs, args, root.resolve().name))
     print(f"wrote {out / 'summary.md'}")
     with open(out / "final_scores.csv", "w", newline="") as f:

@@ -211,6 +211,87 @@ def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
     assert (root / "plots" / "curves_cartpole.png").stat().st_size > 0
 
 
+def test_wrap_label_breaks_after_commas_and_spaces():
+    assert plot.wrap_label("ab [x=1,y=2]", 8) == "ab [x=1,\ny=2]"
+    assert plot.wrap_label("short", 8) == "short"
+    assert plot.wrap_label("averyverylongpiece,b", 8) == "averyverylongpiece,\nb"  # a long piece stays whole
+    tag = "iqnsac [state_hidden_sizes=512,final_hidden_sizes=512,max_grad_norm=1] (n=5)"
+    lines = plot.wrap_label(tag).split("\n")
+    assert "".join(lines).replace(" ", "") == tag.replace(" ", "")  # nothing lost or added
+    assert len(lines) > 1 and max(map(len, lines)) <= plot.LABEL_WIDTH
+
+
+def _text_boxes(fig):
+    """(name, axes, window extent) of every drawn text of a figure, a legend as one box."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = [("suptitle", None, fig._suptitle.get_window_extent(renderer))]
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        texts = [ax.title, ax.xaxis.label, ax.yaxis.label, ax.xaxis.get_offset_text()]
+        lo, hi = sorted(ax.get_xlim())
+        texts += [t for t in ax.get_xticklabels() if lo <= t.get_position()[0] <= hi]
+        lo, hi = sorted(ax.get_ylim())
+        texts += [t for t in ax.get_yticklabels() if lo <= t.get_position()[1] <= hi]
+        boxes += [(repr(t.get_text()), ax, t.get_window_extent(renderer)) for t in texts
+                  if t.get_visible() and t.get_text().strip()]
+        if ax.get_legend() is not None:
+            boxes.append(("legend", ax, ax.get_legend().get_window_extent(renderer)))
+    return boxes
+
+
+def _overlap(a, b) -> bool:
+    """Two window extents share more than a pixel in both directions."""
+    return min(a.x1, b.x1) - max(a.x0, b.x0) > 1 and min(a.y1, b.y1) - max(a.y0, b.y0) > 1
+
+
+def _layout_problems(fig) -> list[str]:
+    """Texts cut off by the figure's edge, texts on top of each other, texts over another panel's plot."""
+    boxes = _text_boxes(fig)
+    width, height = fig.canvas.get_width_height()
+    problems = [f"{name} leaves the figure" for name, _, b in boxes
+                if b.x0 < -1 or b.y0 < -1 or b.x1 > width + 1 or b.y1 > height + 1]
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    for i, (name, own_ax, box) in enumerate(boxes):
+        problems += [f"{name} overlaps {other}" for other, _, b in boxes[i + 1:] if _overlap(box, b)]
+        problems += [f"{name} lies over another panel" for ax in panels
+                     if ax is not own_ax and own_ax is not None and _overlap(box, ax.get_window_extent())]
+    return problems
+
+
+def test_figures_keep_long_override_tags_readable(tmp_path):
+    """Variants with long override tags (Fig. 4.7's Table A.20 grid) get wrapped tick labels and a legend
+    beside the axes: no text leaves the figure, covers another text, or lies over another panel."""
+    root = tmp_path / "exp"
+    long_tag = "state_hidden_sizes=512,final_hidden_sizes=512,max_grad_norm=1"
+    for seed in range(3):
+        _fake_run(root, "lanekeeping-relative", "discrete_sac", seed, [(100, 900.0 + seed)] * 50,
+                  agent="DiscreteSAC")
+        _fake_run(root, "lanekeeping-relative", "qrsac", seed, [(100, 800.0 + seed)] * 50,
+                  tag="critic_hidden_sizes=512-512-512", agent="DiscreteQRSAC")
+        _fake_run(root, "lanekeeping-relative", "iqnsac", seed, [(100, 700.0 + seed)] * 50, tag=long_tag,
+                  agent="DiscreteIQNSAC")
+    data = plot.analyse_env("lanekeeping-relative", plot.load_runs(root), window=500, final_window=500,
+                            points=50)
+    extra = [(f"iqnsac [{long_tag}]", "qrsac [critic_hidden_sizes=512-512-512]")]
+    figures = {
+        "curves": plot.curves_figure(data, 500, 0.95, "none", "Fig. 4.7: ", reps=50),
+        "curves by algo": plot.curves_figure(data, 500, 0.95, "algo", "Fig. 4.7: ", reps=50),
+        "aggregates": plot.aggregates_figure(plot.aggregate([data], 50, 0.95, extra), 0.95, "Fig. 4.7: "),
+    }
+    for name, fig in figures.items():
+        assert _layout_problems(fig) == [], name
+        for ax in fig.axes:  # the labels take room beside the plots, not from them
+            assert ax.get_window_extent().width / fig.dpi > 3.5, name
+        assert fig.get_figwidth() < 12 * len(fig.axes), name  # wrapped, not stretched to the labels' length
+    legend = figures["curves"].axes[0].get_legend()
+    assert any("\n" in t.get_text() for t in legend.get_texts())
+    plt = pytest.importorskip("matplotlib.pyplot")
+    for fig in figures.values():
+        plt.close(fig)
+
+
 def test_unfinished_experiment_runs_are_skipped_unless_asked_for(tmp_path, capsys):
     root = tmp_path / "exp"
     for seed in range(3):
