@@ -287,7 +287,8 @@ def test_figures_keep_long_override_tags_readable(tmp_path):
         assert fig.get_figwidth() < 12 * len(fig.axes), name  # wrapped, not stretched to the labels' length
     legend = figures["curves"].axes[0].get_legend()
     assert any("\n" in t.get_text() for t in legend.get_texts())
-    plt = pytest.importorskip("matplotlib.pyplot")
+    import matplotlib.pyplot as plt  # a dependency of plot.py, imported by the figures above
+
     for fig in figures.values():
         plt.close(fig)
 
