@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.text import Text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 import plot  # noqa: E402
@@ -225,7 +226,11 @@ def _text_boxes(fig):
     """(name, axes, window extent) of every drawn text of a figure, a legend as one box."""
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
-    boxes = [("suptitle", None, fig._suptitle.get_window_extent(renderer))]
+    # The suptitle through public API: the figure-level text (no axes) that get_suptitle() names.
+    suptitles = fig.findobj(lambda a: isinstance(a, Text) and a.axes is None
+                            and a.get_text() == fig.get_suptitle() != "")
+    assert len(suptitles) == 1, f"expected one suptitle, found {len(suptitles)}"
+    boxes = [("suptitle", None, suptitles[0].get_window_extent(renderer))]
     for ax in fig.axes:
         if not ax.get_visible():
             continue
