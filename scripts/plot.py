@@ -410,7 +410,8 @@ def curves_figure(data: EnvData, window: int, confidence: float, panel_by: str, 
             ax.plot(data.x, mean, color=color, lw=1.6, label=label)
             ax.fill_between(data.x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_xlabel("env steps")
-        ax.set_title(name or data.env)
+        if name:  # one unnamed panel ('none'): the suptitle already names the env
+            ax.set_title(name)
         ax.grid(alpha=0.3)
         labels = ax.get_legend_handles_labels()[1]
         if any("\n" in label for label in labels):  # long override tags: the legend goes right of the axes

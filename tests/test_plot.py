@@ -208,6 +208,11 @@ def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
     assert plot.curve_panels(data, "tag") == {t: [f"dqn [{t}]", f"iqn [{t}]"] for t in tags}
     assert plot.curve_panels(data, "algo") == {a: [f"{a} [{t}]" for t in tags] for a in ("dqn", "iqn")}
     assert list(plot.curve_panels(data, "none")) == [""]
+    # The env is named once, in the suptitle: a panel title says what tells the panels apart.
+    one = plot.curves_figure(data, 10, 0.95, "none", "x: ", reps=20)
+    assert "cartpole" in one.get_suptitle() and [ax.get_title() for ax in one.axes] == [""]
+    by_tag = plot.curves_figure(data, 10, 0.95, "tag", "x: ", reps=20)
+    assert [ax.get_title() for ax in by_tag.axes] == tags
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--panel-by", "tag"]) == 0
     assert (root / "plots" / "curves_cartpole.png").stat().st_size > 0
 
