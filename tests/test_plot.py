@@ -213,6 +213,10 @@ def test_curve_panels_by_algorithm_or_by_override_tag(tmp_path):
     assert "cartpole" in one.get_suptitle() and [ax.get_title() for ax in one.axes] == [""]
     by_tag = plot.curves_figure(data, 10, 0.95, "tag", "x: ", reps=20)
     assert [ax.get_title() for ax in by_tag.axes] == tags
+    import matplotlib.pyplot as plt  # a dependency of plot.py, imported by the figures above
+
+    plt.close(one)
+    plt.close(by_tag)
     assert plot.main([str(root), "--window", "10", "--reps", "20", "--panel-by", "tag"]) == 0
     assert (root / "plots" / "curves_cartpole.png").stat().st_size > 0
 
