@@ -285,44 +285,46 @@ torch.manual_seed(0)
 nn = torch.nn
 net = nn.Sequential(nn.Linear(64, 512), nn.ReLU(), nn.Linear(512, 512), nn.ReLU(), nn.Linear(512, 7))
 x = torch.randn(2560, 64)  # batch 256 x 10 taus, as Discrete IQNSAC's critic on cruise control
-for step in range(75):  # forward and backward: 5 MiB activations and gradients, freed after each step
-    if step == 50:
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+faults = []
+for step in range(100):  # forward and backward: 5 MiB activations and gradients, freed after each step
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     net(x).square().mean().backward()
-usage = resource.getrusage(resource.RUSAGE_SELF)
-print(usage.ru_minflt - before, usage.ru_maxrss)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(*faults[50:], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
     tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
-    faulting = 25 * tensor_pages // 4  # a quarter of an activation per step over steps 51-75
+    window = 50  # steps 51-100
 
-    def probe(mode: str) -> tuple[int, int]:
-        """(page faults over steps 51-75, peak RSS in KiB) of MALLOC_PROBE in a fresh process."""
+    def probe(mode: str) -> tuple[int, int, int]:
+        """(steps of 51-100 that fault in half an activation or more, their faults, peak RSS in KiB) of
+        MALLOC_PROBE in a fresh process."""
         proc = subprocess.run([sys.executable, "-c", MALLOC_PROBE, mode], cwd=ROOT, capture_output=True,
                               text=True, timeout=120, check=True)
         if mode == "reuse":
             assert proc.stdout.startswith("malloc: glibc ") and "M_TRIM_THRESHOLD 1 GiB" in proc.stdout
-        faults, peak = map(int, proc.stdout.split()[-2:])
-        return faults, peak
+        *faults, peak = map(int, proc.stdout.split()[-window - 1:])
+        return sum(f >= tensor_pages // 2 for f in faults), sum(faults), peak
 
-    # glibc's defaults hand freed activations back to the OS, and every step faults them in again
-    # (measured over steps 51-75: 16,000-101,000 faults). Not always: glibc's adaptive mmap threshold can
-    # keep them in the heap, depending on the heap's layout, and under pytest -n 2 some processes measured
-    # 0. So the defaults get up to five fresh processes, of which one must show the faults.
+    # glibc's defaults hand freed activations back to the OS, and most steps fault them in again (measured:
+    # 29-42 of the 50 steps, up to 7616 faults in one step). Not always: glibc's adaptive mmap threshold
+    # can keep them in the heap, depending on the heap's layout, and under pytest -n 2 some processes
+    # measured 0. So the defaults get up to five fresh processes, of which one must show faults in at least
+    # 20 steps, five times what reuse may have.
     default = []
-    while len(default) < 5 and not any(f > faulting for f, _ in default):
+    while len(default) < 5 and not any(n >= 20 for n, _, _ in default):
         default.append(probe("default"))
-    default_faults = max(f for f, _ in default)
-    # Kept for reuse, the heap grows over the first steps, then stops: steps 51-75 fault in at most about
-    # one activation (measured: 0 or 1280 faults), in every process.
-    reuse_faults, peak_reuse = probe("reuse")
-    assert default_faults > faulting, default
-    assert reuse_faults <= 2 * tensor_pages and 5 * reuse_faults < default_faults, (reuse_faults, default)
-    # about the same peak memory (measured: 286-302 MB with the defaults, 297-318 MB kept for reuse)
-    assert peak_reuse < max(p for _, p in default) + 64 * 1024, (peak_reuse, default)  # ru_maxrss: KiB
+    # Kept for reuse, the heap grows over the first steps, then stops. A late step may still grow it by an
+    # activation (measured: 0-2 such steps, up to 3840 faults in all), but the faults do not come back
+    # step after step.
+    reuse_steps, reuse_faults, peak_reuse = probe("reuse")
+    assert max(n for n, _, _ in default) >= 20, default
+    assert reuse_steps <= 4 and reuse_faults <= 5 * tensor_pages, (reuse_steps, reuse_faults, default)
+    # about the same peak memory (measured: 286-302 MB with the defaults, 297-323 MB kept for reuse)
+    assert peak_reuse < max(p for _, _, p in default) + 64 * 1024, (peak_reuse, default)  # ru_maxrss: KiB
 
 
 def test_threads_reach_the_agent_cli_and_bad_counts_are_refused(tmp_path):
