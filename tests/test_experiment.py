@@ -298,6 +298,8 @@ print(*faults[50:], resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
     tensor_pages = 2560 * 512 * 4 // os.sysconf("SC_PAGE_SIZE")  # one activation
     window = 50  # steps 51-100
+    reuse_steps_max = 4  # steps that may still grow the heap when freed memory is kept for reuse
+    faulting_steps = 5 * reuse_steps_max  # what the defaults must show in one process
 
     def probe(mode: str) -> tuple[int, int, int]:
         """(steps of 51-100 that fault in half an activation or more, their faults, peak RSS in KiB) of
@@ -313,16 +315,17 @@ def test_reuse_freed_memory_ends_the_page_faults_of_repeated_updates():
     # 29-42 of the 50 steps, up to 7616 faults in one step). Not always: glibc's adaptive mmap threshold
     # can keep them in the heap, depending on the heap's layout, and under pytest -n 2 some processes
     # measured 0. So the defaults get up to five fresh processes, of which one must show faults in at least
-    # 20 steps, five times what reuse may have.
+    # faulting_steps steps.
     default = []
-    while len(default) < 5 and not any(n >= 20 for n, _, _ in default):
+    while len(default) < 5 and not any(n >= faulting_steps for n, _, _ in default):
         default.append(probe("default"))
     # Kept for reuse, the heap grows over the first steps, then stops. A late step may still grow it by an
     # activation (measured: 0-2 such steps, up to 3840 faults in all), but the faults do not come back
     # step after step.
     reuse_steps, reuse_faults, peak_reuse = probe("reuse")
-    assert max(n for n, _, _ in default) >= 20, default
-    assert reuse_steps <= 4 and reuse_faults <= 5 * tensor_pages, (reuse_steps, reuse_faults, default)
+    assert max(n for n, _, _ in default) >= faulting_steps, default
+    assert reuse_steps <= reuse_steps_max and reuse_faults <= 5 * tensor_pages, \
+        (reuse_steps, reuse_faults, default)
     # about the same peak memory (measured: 286-302 MB with the defaults, 297-323 MB kept for reuse)
     assert peak_reuse < max(p for _, _, p in default) + 64 * 1024, (peak_reuse, default)  # ru_maxrss: KiB
 
