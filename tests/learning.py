@@ -46,6 +46,17 @@ def last20_reaches(agent, threshold: float, max_steps: int) -> tuple[float, int]
     return last20(agent.episodes), agent.num_timesteps
 
 
+def last20_reaches_per_seed(make_agent, seeds, threshold: float, max_steps: int) -> dict:
+    """`last20_reaches` for `make_agent(seed)` on each seed: seed -> last-20 mean when it stopped."""
+    reached = {}
+    for seed in seeds:
+        agent = make_agent(seed)
+        mean, steps = last20_reaches(agent, threshold, max_steps)
+        print(f"{type(agent).__name__} seed {seed}: last-20 mean {mean:.1f} at step {steps}")
+        reached[seed] = mean
+    return reached
+
+
 def eval_reaches(agent, threshold: float, max_steps: int, every: int = 2000, start: int = 6000):
     """Train `start` steps, then `every` steps at a time, with a 5-episode deterministic evaluation after
     each chunk, until an evaluation reaches `threshold` or `max_steps` are done.

@@ -2,7 +2,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from learning import last20, last20_reaches, reached_on_majority
+from learning import last20, last20_reaches_per_seed, reached_on_majority
 
 from dsac import DQN, dqn
 from dsac.dqn import dqn_loss, dqn_target
@@ -220,11 +220,7 @@ SEEDS = (0, 1, 2, 3, 4)
 @pytest.mark.slow
 def test_learns_cartpole():
     """The last-20 mean reaches 450 within 50k steps on a majority of seeds 0-4 (see tests/learning.py)."""
-    reached = {}
-    for seed in SEEDS:
-        mean, steps = last20_reaches(DQN("cartpole", seed=seed), 450, 50_000)
-        print(f"DQN seed {seed}: last-20 mean {mean:.1f} at step {steps}")
-        reached[seed] = mean
+    reached = last20_reaches_per_seed(lambda seed: DQN("cartpole", seed=seed), SEEDS, 450, 50_000)
     assert reached_on_majority(reached, 450), reached
 
 

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from learning import last20_reaches, reached_on_majority
+from learning import last20_reaches_per_seed, reached_on_majority
 from torch import nn
 
 import dsac.iqn as iqn
@@ -451,9 +451,5 @@ def test_iqn_learns_cartpole():
 
     300, below the thesis's ceiling of about 400 for IQN on CartPole (Sec. 4.3, Fig. 4.3).
     """
-    reached = {}
-    for seed in (0, 1, 2, 3, 4):
-        mean, steps = last20_reaches(IQN("cartpole", seed=seed), 300, 50_000)
-        print(f"IQN seed {seed}: last-20 mean {mean:.1f} at step {steps}")
-        reached[seed] = mean
+    reached = last20_reaches_per_seed(lambda seed: IQN("cartpole", seed=seed), (0, 1, 2, 3, 4), 300, 50_000)
     assert reached_on_majority(reached, 300), reached
