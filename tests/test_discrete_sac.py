@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from learning import best_last20, last20_reaches
 
 from dsac import DiscreteSAC, discrete_sac
 from dsac.discrete_sac import (
@@ -149,17 +150,8 @@ def test_predict_sampling_and_two_agents_independent():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_cartpole_learns(seed):
     """CartPole preset (Table A.4, C = 1): a last-20-episode mean >= 450 within 50k steps."""
-    best = [0.0, 0]
-
-    def reached(agent):
-        if agent.episodes and agent.episodes[-1][0] == agent.num_timesteps and len(agent.episodes) >= 20:
-            mean = float(np.mean([r for _, r, _ in agent.episodes[-20:]]))
-            if mean > best[0]:
-                best[:] = [mean, agent.num_timesteps]
-            return mean < 450
-        return True
-
-    agent = DiscreteSAC("cartpole", seed=seed).learn(50_000, callback=reached)
-    print(f"DiscreteSAC cartpole seed {seed}: best last-20 mean {best[0]:.1f} at step {best[1]}, "
-          f"alpha {agent.alpha:.3g}")
-    assert best[0] >= 450, best
+    agent = DiscreteSAC("cartpole", seed=seed)
+    mean, steps = last20_reaches(agent, 450, 50_000)
+    print(f"DiscreteSAC cartpole seed {seed}: last-20 mean {mean:.1f} at step {steps} "
+          f"(best {best_last20(agent.episodes):.1f}), alpha {agent.alpha:.3g}")
+    assert mean >= 450, (mean, steps)
