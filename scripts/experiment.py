@@ -299,8 +299,13 @@ def platform_summary() -> str:
     import torch
     from threadpoolctl import threadpool_info
 
+    # numpy's BLAS only: scipy's wheel bundles an OpenBLAS of its own, listed too once scipy is imported
+    libs = [lib for lib in threadpool_info() if lib.get("user_api") == "blas"]
+    numpy_dir = os.path.dirname(os.path.abspath(np.__file__))
+    numpy_dirs = (numpy_dir + os.sep, numpy_dir + ".libs" + os.sep)  # the package, and a wheel's bundled libs
+    own = [lib for lib in libs if os.path.abspath(lib.get("filepath") or "").startswith(numpy_dirs)]
     blas = [f"{lib.get('internal_api')} {lib.get('version')} {lib.get('architecture')}"
-            for lib in threadpool_info() if lib.get("user_api") == "blas"]
+            for lib in own or libs]  # all of them where numpy links a system BLAS
     cpu = platform.processor() or platform.machine()
     with contextlib.suppress(OSError):
         with open("/proc/cpuinfo") as f:

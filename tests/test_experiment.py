@@ -270,7 +270,11 @@ def test_platform_line_names_what_decides_the_last_bits():
     kernels = [lib["architecture"] for lib in threadpool_info()
                if lib.get("user_api") == "blas" and lib.get("architecture")]
     assert kernels, "numpy loaded no BLAS that reports its kernel (pip's numpy ships OpenBLAS)"
-    assert all(kernel in line for kernel in kernels), (kernels, line)
+    assert any(kernel in line for kernel in kernels), (kernels, line)
+    # numpy's BLAS only: scipy's wheel loads an OpenBLAS of its own, which a run's process may not import
+    import scipy.stats  # noqa: F401
+
+    assert experiment.platform_summary() == line
 
 
 MALLOC_PROBE = """
