@@ -275,6 +275,13 @@ def test_platform_line_names_what_decides_the_last_bits():
     import scipy.stats  # noqa: F401
 
     assert experiment.platform_summary() == line
+    blas_part = line.split("(blas ", 1)[1].split(")", 1)[0]
+    numpy_version = np.__config__.CONFIG["Build Dependencies"]["blas"].get("version")  # numpy's own record
+    if numpy_version:
+        assert f" {numpy_version} " in f" {blas_part} ", (numpy_version, line)
+    others = {lib.get("version") for lib in threadpool_info() if lib.get("user_api") == "blas"}
+    others -= {numpy_version, None}
+    assert not any(f" {v} " in f" {blas_part} " for v in others), (others, line)
 
 
 MALLOC_PROBE = """
