@@ -16,6 +16,9 @@ study. A crashed or killed worker loses only its running trial: re-run the comma
 is loaded, its finished trials kept); the dead worker's trial is marked FAIL once its heartbeat is older
 than `--grace-s` and is retried once by a later worker. The workers of `--workers N` stop with their
 command: Ctrl-C or `kill -INT` marks their running trials FAIL, and they die with it (Linux) if it is killed.
+A worker stopped mid-write (SIGINT inside a storage call, or SIGKILLed after the grace time) can leave its
+trial RUNNING: each trial records its worker (`user_attrs["worker"]`: host, pid) as its first write, and
+the launcher marks FAIL what its own stopped workers left RUNNING (`fail_trials_of`).
 
 After every finished trial, the best configuration so far is written to
 `results/tune/<study>/best.json`: only config fields (tuples as JSON lists, without `seed`), which every
@@ -26,13 +29,16 @@ agent CLI accepts: `python -m dsac.<algo> --env <env> --config best.json --seed 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import inspect
 import json
 import math
 import multiprocessing
 import os
+import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -267,6 +273,29 @@ def jsonable(config: dict) -> dict:
     return json.loads(json.dumps(config))  # tuples -> lists
 
 
+class deferred_interrupt(contextlib.AbstractContextManager):
+    """SIGINT inside the block raises KeyboardInterrupt when the block ends, not in the middle. Around a
+    trial's own storage writes (report, prune check: every evaluation): a worker interrupted inside
+    sqlite's commit could fail to mark its trial FAIL before the launcher's SIGKILL, leaving it RUNNING.
+    Only in the main thread (signal handlers can be set nowhere else); elsewhere it does nothing."""
+
+    def __enter__(self):
+        import signal
+
+        self.pending, self.previous = [], None
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, lambda signum, frame: self.pending.append(signum))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+        if self.pending:
+            raise KeyboardInterrupt
+
+
 def make_objective(args, fixed: dict):
     import numpy as np
     import optuna
@@ -279,6 +308,8 @@ def make_objective(args, fixed: dict):
     space = SEARCH_SPACES[args.algo]
 
     def objective(trial) -> float:
+        with deferred_interrupt():  # who runs it, for fail_trials_of
+            trial.set_user_attr("worker", {"host": socket.gethostname(), "pid": os.getpid()})
         s = Space(trial, fixed, fields)
         space(s, probe)
         config = {**s.config, **fixed}
@@ -290,8 +321,10 @@ def make_objective(args, fixed: dict):
         def evaluate_and_report() -> None:
             value = float(agent.evaluate(args.eval_episodes).mean())
             evaluations.append(value)
-            trial.report(value, agent.num_timesteps)
-            if trial.should_prune():
+            with deferred_interrupt():  # no SIGINT mid-commit: see deferred_interrupt
+                trial.report(value, agent.num_timesteps)
+                prune = trial.should_prune()
+            if prune:
                 raise optuna.TrialPruned(f"pruned at step {agent.num_timesteps} (evaluation {value:.2f})")
 
         def callback(agent_) -> bool:
@@ -363,6 +396,30 @@ def run_worker(args) -> None:
         print(f"tune: best trial {study.best_trial.number}: value {study.best_value:.4g}; config {path}")
 
 
+def fail_trials_of(storage_url: str, name: str, pids: set[int], host: str | None = None) -> int:
+    """Mark FAIL the RUNNING trials of study `name` whose worker (`user_attrs["worker"]`) ran on `host`
+    (default this one) as one of `pids`, and return how many. For the launcher, once its workers are dead:
+    a trial another worker runs, here or elsewhere, is left alone, and one that finished meanwhile too."""
+    import optuna
+    from optuna.trial import TrialState
+
+    host = host or socket.gethostname()
+    storage = make_storage(storage_url, None, None)
+    study_id = storage.get_study_id_from_name(name)
+    failed = 0
+    for trial in storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,)):
+        worker = trial.user_attrs.get("worker") or {}
+        if worker.get("host") != host or worker.get("pid") not in pids:
+            continue
+        trial_id = storage.get_trial_id_from_study_id_trial_number(study_id, trial.number)
+        try:
+            storage.set_trial_state_values(trial_id, TrialState.FAIL)
+            failed += 1
+        except optuna.exceptions.UpdateFinishedTrialError:  # its worker finished it after all
+            pass
+    return failed
+
+
 def spawned_worker(args) -> None:
     """A worker started by `--workers N`: it dies with this command (Linux), as experiment.py's do."""
     die_with_parent()
@@ -422,6 +479,16 @@ def main(argv=None) -> int:
         print("tune: interrupted; the running trials are marked FAIL, re-run the command to go on",
               file=sys.stderr, flush=True)
         interrupt_workers(procs)
+        try:
+            failed = fail_trials_of(args.storage, study_name(args), {proc.pid for proc in procs})
+        except KeyError:  # no worker got as far as creating the study
+            failed = 0
+        except Exception as err:  # noqa: BLE001 - the heartbeat still fails them (see the docstring)
+            print(f"tune: marking the stopped workers' trials FAIL failed ({type(err).__name__}: {err})",
+                  file=sys.stderr)
+            failed = 0
+        if failed:
+            print(f"tune: {failed} trial(s) its stopped workers left RUNNING marked FAIL", file=sys.stderr)
         return 130
     return max(abs(proc.exitcode or 0) for proc in procs)
 

@@ -202,6 +202,57 @@ def running_process(pid: int, wait_s: float = 5.0) -> bool:
         time.sleep(0.05)
 
 
+def test_deferred_interrupt_raises_at_the_end_of_its_block():
+    """SIGINT inside the block: the block runs to its end, then KeyboardInterrupt; the handler is restored;
+    an exception of the block gives way to the interrupt; without a signal nothing happens."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can be set in the main thread only")
+    before = signal.getsignal(signal.SIGINT)
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with tune.deferred_interrupt():
+            os.kill(os.getpid(), signal.SIGINT)
+            reached.append("after the signal")  # a storage commit here is not cut
+    assert reached == ["after the signal"]
+    assert signal.getsignal(signal.SIGINT) is before
+    with pytest.raises(KeyboardInterrupt):
+        with tune.deferred_interrupt():
+            os.kill(os.getpid(), signal.SIGINT)
+            raise optuna.TrialPruned("pruned")  # the interrupt wins: the worker stops
+    with tune.deferred_interrupt():
+        reached.append("no signal")
+    assert reached[-1] == "no signal" and signal.getsignal(signal.SIGINT) is before
+
+
+def test_fail_trials_of_fails_only_the_stopped_workers_running_trials(tmp_path):
+    """The launcher's clean-up after its workers died: FAIL their RUNNING trials, none of anyone else's."""
+    import socket
+
+    storage = f"sqlite:///{tmp_path / 'own.db'}"
+    study = optuna.create_study(study_name="s", storage=storage)
+    here = socket.gethostname()
+    workers = [{"host": here, "pid": 101}, {"host": here, "pid": 202}, {"host": "elsewhere", "pid": 101},
+               None, {"host": here, "pid": 101}]
+    trials = []
+    for worker in workers:
+        trial = study.ask()
+        if worker is not None:
+            trial.set_user_attr("worker", worker)
+        trials.append(trial)
+    study.tell(trials[4], 1.0)  # finished by its worker: stays COMPLETE
+    assert tune.fail_trials_of(storage, "s", {101, 303}) == 1
+    states = [t.state for t in optuna.load_study(study_name="s", storage=storage).trials]
+    R, F = optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.FAIL
+    assert states == [F, R, R, R, optuna.trial.TrialState.COMPLETE], states
+    assert tune.fail_trials_of(storage, "s", {202}, host=here) == 1
+    assert tune.fail_trials_of(storage, "s", {202}) == 0  # nothing left of that worker's
+    with pytest.raises(KeyError):
+        tune.fail_trials_of(storage, "no such study", {101})
+
+
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
 def test_stopping_the_launcher_stops_its_workers(tmp_path, sig):
     """`tune.py --workers 2 --malloc-reuse`: each worker logs its allocator line. `kill -INT <launcher>`
