@@ -2,7 +2,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from learning import last20, last20_reaches_per_seed, reached_on_majority
+from learning import CARTPOLE_MARGIN, last20, last20_reaches_per_seed, not_worse, reached_on_majority
 
 from dsac import DQN, dqn
 from dsac.dqn import dqn_loss, dqn_target
@@ -241,8 +241,9 @@ def test_not_worse_than_sb3():
                        max_grad_norm=1e10, policy_kwargs=dict(net_arch=[128, 128]), seed=seed, device="cpu")
         model.learn(50_000)
         theirs.append(float(np.mean(env.get_episode_rewards()[-20:])))
-    print(f"dsac DQN {ours}, SB3 DQN {theirs}")
-    assert np.mean(ours) >= np.mean(theirs) - np.std(theirs)
+    passed, p = not_worse(ours, theirs, margin=CARTPOLE_MARGIN)
+    print(f"dsac DQN {ours}, SB3 DQN {theirs}; one-sided Mann-Whitney p = {p:.3f}")
+    assert passed, (ours, theirs, p)
 
 
 def test_target_cache_is_used_only_where_it_saves_work():

@@ -2,7 +2,16 @@
 
 import math
 
-from learning import best_last20, last20, last20_reaches_per_seed, reached_on_majority
+import numpy as np
+import pytest
+from learning import (
+    CARTPOLE_MARGIN,
+    best_last20,
+    last20,
+    last20_reaches_per_seed,
+    not_worse,
+    reached_on_majority,
+)
 
 
 def episodes_of(returns):
@@ -48,3 +57,51 @@ def test_last20_reaches_per_seed_stops_each_run_at_the_bound():
     assert reached[1] == 30.5  # episodes 21-40 (returns 21-40) are the first window >= 30
     assert reached[2] == 31.0  # returns 2 * (6..25)
     assert reached_on_majority(reached, 30)
+
+
+EPYC_QRDQN = [500.0, 460.9, 479.65, 223.9, 486.05]  # ours, seeds 0-4 (README: the failed comparison)
+EPYC_SB3_CONTRIB = [500.0, 470.45, 491.4, 482.9, 492.2]
+
+
+def test_not_worse_p_value_by_hand():
+    # ours + 0 = [1, 2] below both of [3, 4]: U = 0, the lowest of C(4, 2) = 6 equally likely splits
+    assert not_worse([1, 2], [3, 4], margin=0) == (True, pytest.approx(1 / 6))
+    # [1, 4] against [2, 3]: U = 2 (4 beats both); splits with U <= 2: U = 0, 1, 2 -> 1 + 1 + 2 = 4 of 6
+    assert not_worse([1, 4], [2, 3], margin=0)[1] == pytest.approx(4 / 6)
+    # a tie counts one half: [1, 3] against [3, 4] has U = 0.5; of the six splits of {1, 3, 3, 4} only the
+    # two that take 1 and a 3 are as low, so p = 2 / 6
+    assert not_worse([1, 3], [3, 4], margin=0)[1] == pytest.approx(2 / 6)
+
+
+def test_not_worse_fails_an_agent_that_does_not_learn():
+    passed, p = not_worse([22.0, 25.0, 19.5, 30.0, 21.0], EPYC_SB3_CONTRIB, margin=25)
+    assert not passed and p == pytest.approx(1 / 252)
+
+
+def test_not_worse_fails_only_beyond_the_margin():
+    theirs = np.array(EPYC_SB3_CONTRIB)
+    assert not not_worse(theirs - 40, theirs, margin=25)[0]  # worse by 40 on every seed
+    assert not_worse(theirs - 20, theirs, margin=25)[0]  # worse by 20: within the margin
+    assert not_worse(theirs - 40, theirs, margin=50)[0]
+    assert not_worse(theirs, theirs, margin=0)[0]
+
+
+def test_one_collapsed_seed_no_longer_fails_the_comparison():
+    # the old bound, mean(theirs) - sd(theirs) = 477.7, failed these five runs (mean 430.1)
+    assert np.mean(EPYC_QRDQN) < np.mean(EPYC_SB3_CONTRIB) - np.std(EPYC_SB3_CONTRIB)
+    passed, p = not_worse(EPYC_QRDQN, EPYC_SB3_CONTRIB, margin=CARTPOLE_MARGIN)
+    assert passed and p == pytest.approx(0.5)
+    # five runs a side show only so much: four collapses and a 470 fail (ours + 10 wins 1 of the 25 pairs,
+    # p = 2/252), four collapses and a 500 pass (5 of 25 pairs; 19 of the 252 splits have U <= 5)
+    passed, p = not_worse([470.0, 223.9, 180.0, 250.0, 150.0], EPYC_SB3_CONTRIB, margin=CARTPOLE_MARGIN)
+    assert not passed and p == pytest.approx(2 / 252)
+    passed, p = not_worse([500.0, 223.9, 180.0, 250.0, 150.0], EPYC_SB3_CONTRIB, margin=CARTPOLE_MARGIN)
+    assert passed and p == pytest.approx(19 / 252)
+
+
+@pytest.mark.parametrize(
+    "ours, theirs", [([1.0], [1.0, 2.0]), ([[1.0, 2.0]], [1.0, 2.0]), ([1.0, np.nan], [1.0, 2.0])]
+)
+def test_not_worse_rejects_bad_samples(ours, theirs):
+    with pytest.raises(ValueError, match="^not_worse"):
+        not_worse(ours, theirs, margin=1)

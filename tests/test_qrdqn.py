@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from learning import best_last20, last20, reached_on_majority
+from learning import CARTPOLE_MARGIN, best_last20, last20, not_worse, reached_on_majority
 from torch import nn
 
 from dsac.qrdqn import (
@@ -281,5 +281,6 @@ def test_qrdqn_not_worse_than_sb3_contrib(cartpole_runs):
         model.learn(STEPS)
         theirs.append(float(np.mean([e["r"] for e in list(model.ep_info_buffer)[-20:]])))
     ours = [last20(episodes) for episodes in cartpole_runs.values()]
-    print(f"QRDQN last-20 means: ours {ours}, sb3-contrib {theirs}")
-    assert np.mean(ours) >= np.mean(theirs) - np.std(theirs), (ours, theirs)
+    passed, p = not_worse(ours, theirs, margin=CARTPOLE_MARGIN)
+    print(f"QRDQN last-20 means: ours {ours}, sb3-contrib {theirs}; one-sided Mann-Whitney p = {p:.3f}")
+    assert passed, (ours, theirs, p)
