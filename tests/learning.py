@@ -83,6 +83,7 @@ def eval_reaches(agent, threshold: float, max_steps: int, every: int = 2000, sta
             break
     return best, agent.num_timesteps
 
+
 # A CartPole comparison's margin: 2% of the maximum return (500). Resampling 5-vs-5 comparisons from 15 runs
 # a side of QR-DQN and sb3-contrib (README), it failed 1% of comparisons between equal sides and 50% when
 # ours was 50 worse on every run; a margin of 25 failed 0.1% and 38%.
