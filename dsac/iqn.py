@@ -818,12 +818,15 @@ class IQN:
         taus = self._sample_taus(cfg.num_tau_samples, b)  # tau_i: (N,) or (B, N)
         tau_prime = self._sample_taus(cfg.num_tau_prime_samples, b)  # tau'_j: (N',) or (B, N')
         select = self._acting_taus(b, deterministic=False, target=True)  # beta(tau_k): (K,) or (B, K)
-        with torch.no_grad():  # one target pass, (B, K + N', A): K taus for a*, then the N' target taus
-            next_all = self.target_net(batch.next_obs, torch.cat([select, tau_prime], dim=-1))
-            # (B, K, A) values that choose a*: the target's, or the online network's (double_q)
-            chooser = self.q_net(batch.next_obs, select) if cfg.double_q else next_all[:, :k]
+        with torch.no_grad():
+            if cfg.double_q:  # a* from the online network's (B, K, A); the target runs on the N' taus only
+                chooser = self.q_net(batch.next_obs, select)
+                next_z = self.target_net(batch.next_obs, tau_prime)  # (B, N', A)
+            else:  # one target pass, (B, K + N', A): K taus for a*, then the N' target taus
+                next_all = self.target_net(batch.next_obs, torch.cat([select, tau_prime], dim=-1))
+                chooser, next_z = next_all[:, :k], next_all[:, k:]
         z = self.q_net(batch.obs, taus)  # (B, N, A), at the same taus the loss weights with
-        loss = iqn_loss(z, taus, batch.actions, batch.rewards, chooser, next_all[:, k:],
+        loss = iqn_loss(z, taus, batch.actions, batch.rewards, chooser, next_z,
                         batch.terminated, cfg.gamma, cfg.kappa)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

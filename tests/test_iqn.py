@@ -254,7 +254,7 @@ def test_double_q_chooses_a_star_with_the_online_network(double_q, monkeypatch):
     real_loss = iqn.iqn_loss
 
     def recording_loss(z, taus, actions, rewards, next_z_select, next_z, terminated, gamma, kappa=1.0):
-        seen["select"] = next_z_select
+        seen["select"], seen["next_z"] = next_z_select, next_z
         return real_loss(z, taus, actions, rewards, next_z_select, next_z, terminated, gamma, kappa)
 
     calls = []
@@ -263,20 +263,29 @@ def test_double_q_chooses_a_star_with_the_online_network(double_q, monkeypatch):
         real_forward = net.forward
         def forward(obs, taus, _real=real_forward, _name=name):  # noqa: E306
             out = _real(obs, taus)
-            calls.append((_name, out))
+            calls.append((_name, obs, taus, out))
             return out
         monkeypatch.setattr(net, "forward", forward)
     monkeypatch.setattr(iqn, "iqn_loss", recording_loss)
     calls.clear()
     agent._train_step()
-    k = agent.config.num_quantile_samples
-    target_select = next(out for name, out in calls if name == "target_net")[:, :k]
+    k, n_prime = agent.config.num_quantile_samples, agent.config.num_tau_prime_samples
+    ((_, next_obs, target_taus, target_out),) = [c for c in calls if c[0] == "target_net"]
     if double_q:  # the online network's (B, K, A) values at s' choose a*, not the target's
-        online_select = [out for name, out in calls if name == "q_net" and out.shape[1] == k]
-        assert len(online_select) == 1 and torch.equal(seen["select"], online_select[0])
-        assert not torch.equal(seen["select"], target_select)
-    else:
-        assert torch.equal(seen["select"], target_select)
+        online_select = [c for c in calls if c[0] == "q_net" and c[3].shape[1] == k]
+        assert len(online_select) == 1 and torch.equal(seen["select"], online_select[0][3])
+        # the target net runs on the N' taus only (its values at the K taus would go unused) ...
+        assert target_taus.shape == (n_prime,) and torch.equal(seen["next_z"], target_out)
+        # ... and gives the same values as one pass on the K + N' taus would (rows are independent)
+        select_taus = online_select[0][2]
+        with torch.no_grad():
+            both = agent.target_net(next_obs, torch.cat([select_taus, target_taus]))
+        assert torch.allclose(seen["next_z"], both[:, k:], atol=1e-6)
+        assert not torch.allclose(seen["select"], both[:, :k])
+    else:  # one target pass on the K taus, then the N' taus'
+        assert target_taus.shape == (k + n_prime,)
+        assert torch.equal(seen["select"], target_out[:, :k])
+        assert torch.equal(seen["next_z"], target_out[:, k:])
 
 
 def test_quantile_huber_copy_golden_values():
@@ -308,11 +317,11 @@ def test_train_step_weights_the_loss_with_the_taus_of_the_forward_pass(share, mo
     (select_taus, online_taus), (target_taus,) = agent.q_net.calls, agent.target_net.calls
     shape = (8,) if share else (32, 8)
     assert online_taus.shape == shape and torch.equal(seen["loss_taus"], online_taus)
-    assert target_taus.shape == ((16,) if share else (32, 16))  # K distorted taus for a*, then the N' taus'
-    # double_q: the online q_beta at those K taus picks a*
-    assert torch.equal(select_taus, target_taus[..., :8])
-    assert torch.all(target_taus[..., :8] <= 0.5)  # cvar:0.5 in a* (risk_in_target)
-    assert not torch.equal(target_taus[..., 8:], online_taus)  # tau' drawn independently of tau
+    # double_q: the online q_beta at K distorted taus picks a*; the target net gets the N' taus' only
+    assert select_taus.shape == shape and target_taus.shape == shape
+    assert torch.all(select_taus <= 0.5)  # cvar:0.5 in a* (risk_in_target)
+    assert not torch.all(target_taus <= 0.5)  # the target's taus' are not distorted
+    assert not torch.equal(target_taus, online_taus)  # tau' drawn independently of tau
 
 
 def learned_quantiles(seed=0, steps=1200):
