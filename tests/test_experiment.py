@@ -420,7 +420,7 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
 
     data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
     runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
-    assert len(runs) == 5 * (6 + 6 + 1 + 1 + 1 + 3 + 1 + 3)
+    assert len(runs) == 5 * (6 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3)
     driving = set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
     cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac",
                                  "--envs", "cruisecontrol", *common]), "driving", tmp_path)
@@ -429,7 +429,10 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
     deep_state = _specs(_cli_groups(["--algos", "iqnsac", "--envs", "lanekeeping",
                                      "--grid", "state_hidden_sizes=[[256,256]]", *common]),
                         "driving", tmp_path)
-    assert len(dqn_c500) == len(deep_state) == 5 and set(cruise) | set(dqn_c500) | set(deep_state) <= driving
+    cruise_c500 = _specs(_cli_groups(["--algos", "dqn", "--envs", "cruisecontrol",
+                                      "--grid", "target_update_interval=500", *common]), "driving", tmp_path)
+    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == 5
+    assert set(cruise) | set(dqn_c500) | set(deep_state) | set(cruise_c500) <= driving
     import dsac.iqnsac
     import dsac.qrsac
 
