@@ -138,35 +138,50 @@ def qrsac_bf16_pair(steps: int):
     return qrsac_pair(steps, precision="bf16")
 
 
-def discrete_iqnsac_pair(steps: int):
-    """Discrete IQNSAC, cruise-control preset (Table A.9: one 512-wide IQN critic, 10 taus, batch 256),
-    the slowest driving run. SB3 has no Discrete IQNSAC: the reference column is sb3-contrib's QR-DQN
-    with dsac.qrdqn's cruise-control preset (512-512-512, 25 quantiles, C = 2000), a yardstick on the
-    same env, not a like-for-like pair. Both start the gradient steps at step 257."""
+def _sb3_qrdqn_cruise(steps: int, seed: int):
+    """sb3-contrib QR-DQN with dsac.qrdqn's cruise-control preset (512-512-512, 25 quantiles, C = 2000,
+    epsilon over 20k steps), no gradient clipping: the yardstick of the implicit-quantile cruise pairs."""
     import gymnasium as gym
     from sb3_contrib import QRDQN as SB3QRDQN
 
     import envs
+
+    return SB3QRDQN(
+        "MlpPolicy", gym.make(envs.resolve("cruisecontrol")), learning_rate=2.5e-4, buffer_size=10_000,
+        learning_starts=257, batch_size=256, gamma=0.99, train_freq=1, gradient_steps=1,
+        target_update_interval=2000, exploration_initial_eps=1.0, exploration_final_eps=0.05,
+        exploration_fraction=min(1.0, 20_000 / steps), max_grad_norm=1e10,
+        policy_kwargs=dict(net_arch=[512, 512, 512], n_quantiles=25), seed=seed, device="cpu", verbose=0,
+    )
+
+
+def discrete_iqnsac_pair(steps: int):
+    """Discrete IQNSAC, cruise-control preset (Table A.9: one 512-wide IQN critic, 10 taus, batch 256),
+    the slowest driving run. SB3 has no Discrete IQNSAC: the reference column is sb3-contrib's QR-DQN
+    with dsac.qrdqn's cruise-control preset, a yardstick on the same env, not a like-for-like pair. Both
+    start the gradient steps at step 257."""
     from dsac import DiscreteIQNSAC
 
     def ours(seed):
         return DiscreteIQNSAC("cruisecontrol", seed=seed)
 
-    def theirs(seed):
-        return SB3QRDQN(
-            "MlpPolicy", gym.make(envs.resolve("cruisecontrol")), learning_rate=2.5e-4, buffer_size=10_000,
-            learning_starts=257, batch_size=256, gamma=0.99, train_freq=1, gradient_steps=1,
-            target_update_interval=2000, exploration_initial_eps=1.0, exploration_final_eps=0.05,
-            exploration_fraction=min(1.0, 20_000 / steps), max_grad_norm=1e10,
-            policy_kwargs=dict(net_arch=[512, 512, 512], n_quantiles=25), seed=seed, device="cpu", verbose=0,
-        )
+    return ours, lambda seed: _sb3_qrdqn_cruise(steps, seed), "cruisecontrol"
 
-    return ours, theirs, "cruisecontrol"
+
+def iqn_cruise_pair(steps: int):
+    """IQN, cruise-control preset (Table A.12: 512-wide q_s, q_q and q_c, N = N' = K = 25, batch 256; about
+    18 GFLOP per update), against the same QR-DQN yardstick as discrete-iqnsac (SB3 has no IQN)."""
+    from dsac import IQN
+
+    def ours(seed):
+        return IQN("cruisecontrol", seed=seed)
+
+    return ours, lambda seed: _sb3_qrdqn_cruise(steps, seed), "cruisecontrol"
 
 
 PAIRS = {"dqn": dqn_pair, "sac": sac_pair, "sac-bf16": sac_bf16_pair, "qrsac": qrsac_pair,
          "qrsac-bf16": qrsac_bf16_pair, "qrdqn": qrdqn_pair, "iqn": iqn_pair,
-         "discrete-iqnsac": discrete_iqnsac_pair}
+         "discrete-iqnsac": discrete_iqnsac_pair, "iqn-cruise": iqn_cruise_pair}
 
 
 def time_learn(model, steps: int) -> float:

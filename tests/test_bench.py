@@ -72,7 +72,7 @@ def epsilon_greedy_settings(ours, theirs) -> dict:
 
 def test_every_pair_is_checked():
     assert set(bench.PAIRS) == {"dqn", "qrdqn", "iqn", "sac", "sac-bf16", "qrsac", "qrsac-bf16",
-                                "discrete-iqnsac"}
+                                "discrete-iqnsac", "iqn-cruise"}
 
 
 def test_dqn_pair_is_like_for_like():
@@ -127,7 +127,7 @@ def test_qrsac_pairs_are_like_for_like_with_tqc(pair):
     assert cfg.precision == ("bf16" if pair.endswith("bf16") else "fp32")
 
 
-@pytest.mark.parametrize("pair", ["iqn", "discrete-iqnsac"])
+@pytest.mark.parametrize("pair", ["iqn", "discrete-iqnsac", "iqn-cruise"])
 def test_yardstick_pairs_share_the_training_loop(pair):
     import envs
 
@@ -135,6 +135,17 @@ def test_yardstick_pairs_share_the_training_loop(pair):
     assert_same(loop_settings(ours, theirs))
     env_id = envs.resolve(env_name) if env_name in envs.ALIASES else env_name
     assert ours.env.spec.id == theirs.env.envs[0].spec.id == env_id
+
+
+def test_iqn_cruise_pair_uses_the_wide_preset_and_the_yardstick_its_settings():
+    ours, theirs, _ = build("iqn-cruise")
+    cfg = ours.config
+    assert cfg.final_hidden_sizes == (512,) and cfg.embedding_dim == 512  # Table A.12, not the CartPole nets
+    # (SB3's epsilon decays over min(1, 20k / bench steps) of the run, so short benches differ there)
+    assert_same({"learning_rate": (cfg.learning_rate, theirs.learning_rate),
+                 "target_update_interval": (cfg.target_update_interval, theirs.target_update_interval),
+                 "no gradient clipping": (cfg.max_grad_norm is None, theirs.max_grad_norm >= 1e10),
+                 "adam eps": (adam_eps(ours), adam_eps(theirs))})  # 0.01 / batch_size on both sides
 
 
 def test_bench_runs_and_prints_the_ratio(capsys):
