@@ -55,18 +55,26 @@ def adam_eps(agent) -> set[float]:
             if isinstance(value, torch.optim.Optimizer) for group in value.param_groups}
 
 
-def epsilon_greedy_settings(ours, theirs) -> dict:
+def update_settings(ours, theirs) -> dict:
+    """The Q-learning update's settings that any pair of epsilon-greedy agents shares."""
     cfg = ours.config
     return {
         "learning_rate": (cfg.learning_rate, theirs.learning_rate),
         "target_update_interval": (cfg.target_update_interval, theirs.target_update_interval),
+        "no gradient clipping": (cfg.max_grad_norm is None, theirs.max_grad_norm >= 1e10),
+        "adam eps": (adam_eps(ours), adam_eps(theirs)),  # QR-DQN, IQN: 0.01 / batch_size on both sides
+    }
+
+
+def epsilon_greedy_settings(ours, theirs) -> dict:
+    cfg = ours.config
+    return {
+        **update_settings(ours, theirs),
         "exploration_initial_eps": (cfg.exploration_initial_eps, theirs.exploration_initial_eps),
         "exploration_final_eps": (cfg.exploration_final_eps, theirs.exploration_final_eps),
         "exploration_steps": (cfg.exploration_steps, round(theirs.exploration_fraction * STEPS)),
         "hidden_sizes": (list(cfg.hidden_sizes), list(theirs.policy.net_arch)),
-        "no gradient clipping": (cfg.max_grad_norm is None, theirs.max_grad_norm >= 1e10),
         "online net acts": (getattr(cfg, "act_with_target", False), False),
-        "adam eps": (adam_eps(ours), adam_eps(theirs)),  # QR-DQN: 0.01 / batch_size on both sides
     }
 
 
@@ -137,15 +145,12 @@ def test_yardstick_pairs_share_the_training_loop(pair):
     assert ours.env.spec.id == theirs.env.envs[0].spec.id == env_id
 
 
-def test_iqn_cruise_pair_uses_the_wide_preset_and_the_yardstick_its_settings():
+def test_iqn_cruise_pair_uses_the_wide_preset_and_shares_the_update_settings():
     ours, theirs, _ = build("iqn-cruise")
     cfg = ours.config
     assert cfg.final_hidden_sizes == (512,) and cfg.embedding_dim == 512  # Table A.12, not the CartPole nets
-    # (SB3's epsilon decays over min(1, 20k / bench steps) of the run, so short benches differ there)
-    assert_same({"learning_rate": (cfg.learning_rate, theirs.learning_rate),
-                 "target_update_interval": (cfg.target_update_interval, theirs.target_update_interval),
-                 "no gradient clipping": (cfg.max_grad_norm is None, theirs.max_grad_norm >= 1e10),
-                 "adam eps": (adam_eps(ours), adam_eps(theirs))})  # 0.01 / batch_size on both sides
+    # not the epsilon schedule: SB3 decays it over min(1, 20k / bench steps) of a run, so short benches differ
+    assert_same(update_settings(ours, theirs))
 
 
 def test_bench_runs_and_prints_the_ratio(capsys):
