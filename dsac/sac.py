@@ -569,6 +569,9 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     run.add_argument("--eval-episodes", type=int, default=10,
                      help="deterministic episodes at the end (0: no final evaluation)")
     run.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    run.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                     help="stop at the first episode end after this many minutes, with a checkpoint there, "
+                          "and exit with status 75; re-running resumes as if never stopped")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     hyper = parser.add_argument_group("hyperparameters (defaults, then the env's preset, then --config)")
     docs = field_docs(config_cls)
@@ -591,11 +594,20 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
 
 # Copied from dsac.dqn.cli_main
 def cli_main(agent_cls, config_cls, argv=None) -> None:
-    """Train from the command line; re-running on an existing run dir resumes from its checkpoint."""
+    """Train from the command line; re-running on an existing run dir resumes from its checkpoint.
+
+    With --time-limit the run stops at the first episode end after the limit: `learn`'s callback stops it
+    there and `learn` writes its checkpoint, an episode-boundary one like the periodic checkpoints, so the
+    resumed run is the uninterrupted one. It then exits with status 75 (EX_TEMPFAIL: try again) before the
+    final evaluation.
+    """
     parser = build_parser(agent_cls, config_cls)
     args = parser.parse_args(argv)
     if args.eval_episodes < 0:
         parser.error(f"--eval-episodes must be >= 0 (0: no final evaluation), got {args.eval_episodes}")
+    if args.time_limit is not None and not math.isfinite(args.time_limit):
+        parser.error(f"--time-limit must be a finite number of minutes, got {args.time_limit}")
+    stop_time = None if args.time_limit is None else time.monotonic() + 60.0 * args.time_limit
     field_names = [f.name for f in dataclasses.fields(config_cls)]
     overrides = {}
     if args.config:
@@ -615,9 +627,16 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
             (run_dir / stale).unlink(missing_ok=True)
         agent = agent_cls(args.env, **overrides)
     remaining = args.total_steps - agent.num_timesteps
-    if remaining > 0:
+    if remaining > 0 and (stop_time is None or time.monotonic() < stop_time):
+        def in_time(learner) -> bool:  # False (stop) at an episode end after the limit
+            return stop_time is None or learner._obs is not None or time.monotonic() < stop_time
+
         agent.learn(remaining, progress_bar=not args.no_progress, run_dir=run_dir,
-                    checkpoint_every=args.checkpoint_every)
+                    checkpoint_every=args.checkpoint_every, callback=in_time)
+    if agent.num_timesteps < args.total_steps:
+        print(f"{name}: stopped at step {agent.num_timesteps} of {args.total_steps} (--time-limit "
+              f"{args.time_limit:g} min); re-run the same command to resume from {checkpoint}")
+        raise SystemExit(75)
     plot_learning_curve(run_dir, f"{name} on {args.env} (seed {agent.config.seed})")
     if args.eval_episodes:
         returns = agent.evaluate(args.eval_episodes)
@@ -908,11 +927,6 @@ class SAC:
                     if logger:
                         wall = self._elapsed + time.perf_counter() - start
                         logger.episode(t, self._episode_return, self._episode_length, wall)
-                        if t >= next_checkpoint:
-                            self._elapsed += time.perf_counter() - start
-                            start = time.perf_counter()
-                            self.save(Path(run_dir) / "checkpoint.pt")
-                            next_checkpoint = (t // checkpoint_every + 1) * checkpoint_every
                 if t % log_interval == 0:
                     now = time.perf_counter()
                     sps = (t - last_log_step) / max(now - last_log_time, 1e-9)
@@ -924,6 +938,13 @@ class SAC:
                     stats.clear()
                     bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{sps:.0f}",
                                     alpha=f"{self.alpha:.3g}", refresh=False)
+                # at an episode end (the env's state is not saved), after the metrics row: a checkpoint at a
+                # row's step must not hold the statistics logged in it
+                if logger and self._obs is None and t >= next_checkpoint:
+                    self._elapsed += time.perf_counter() - start
+                    start = time.perf_counter()
+                    self.save(Path(run_dir) / "checkpoint.pt")
+                    next_checkpoint = (t // checkpoint_every + 1) * checkpoint_every
                 if t % 100 == 0:
                     bar.update(100)
                 if callback is not None and callback(self) is False:

@@ -26,9 +26,13 @@ what was interrupted continues from its last periodic checkpoint. Because the pe
 at episode boundaries and resume bit-identically (the agent contract), the re-run's `episodes.csv` equals an
 uninterrupted run's in the `step`, `return` and `length` columns, row for row (the `time` column is wall-clock
 and differs), and so does `metrics.csv` except its wall-clock columns (`time`, `steps_per_s`): the checkpoint
-holds the update statistics that wait for the next metrics row. Re-running with a larger `--total-steps`
-extends finished runs from their final checkpoint, which was taken mid-episode: that episode is dropped and a
-new one starts, so an extended run is NOT identical to a run launched with the larger total from the start.
+holds the update statistics that wait for the next metrics row. `--time-limit MINUTES` stops every run at its
+first episode end after that many minutes from the launch, with a checkpoint there (an episode-boundary one,
+so the same holds), and starts no run after it; such runs are reported as stopped (exit status 75) and the
+next launch continues them, e.g. before a session or a job allocation ends. Re-running with a larger
+`--total-steps` extends finished runs from their final checkpoint, which was taken mid-episode: that episode
+is dropped and a new one starts, so an extended run is NOT identical to a run launched with the larger total
+from the start.
 
 `--threads N` gives each run N torch threads (default 1); a run with N threads equals, bit for bit, only
 runs with N threads, since the thread count changes the order of float sums.
@@ -80,19 +84,21 @@ class RunSpec:
     threads: int = 1  # torch threads of the run; a launch setting, not part of what the run is
     reuse_memory: bool = False  # reuse_freed_memory() in the run's process (--malloc-reuse); a launch setting
     mkl_intel_path: bool = False  # mkl_intel_path.load() before torch (--mkl-intel-path); a launch setting
+    # the time.time() after which the run stops at its next episode end (--time-limit); a launch setting
+    deadline: float | None = None
 
     def identity(self) -> dict:
         """What makes two specs the same run (the step budget may change between launches)."""
         return dict(algo=self.algo, env=self.env, seed=self.seed, overrides=self.overrides)
 
     def record(self) -> dict:
-        """What spec.json holds: every field but the launch settings `threads`, `reuse_memory` and
-        `mkl_intel_path`, which each launch of run.log names (a re-launch rewrites spec.json, also of finished
-        runs)."""
+        """What spec.json holds: every field but the launch settings (`LAUNCH_SETTINGS`), which each launch of
+        run.log names (a re-launch rewrites spec.json, also of finished runs)."""
         return {k: v for k, v in asdict(self).items() if k not in LAUNCH_SETTINGS}
 
 
-LAUNCH_SETTINGS = ("threads", "reuse_memory", "mkl_intel_path")
+LAUNCH_SETTINGS = ("threads", "reuse_memory", "mkl_intel_path", "deadline")
+STOPPED = 75  # the agent CLI's exit status when --time-limit stopped it (EX_TEMPFAIL: run it again)
 
 
 def parse_value(text: str):
@@ -395,7 +401,8 @@ def die_with_parent() -> None:
 
 
 def run_one(spec: RunSpec) -> dict:
-    """Train one run to `spec.total_steps` through the agent's CLI (resuming it), then mark it done."""
+    """Train one run to `spec.total_steps` through the agent's CLI (resuming it), then mark it done; or, with
+    `spec.deadline`, until its first episode end after the deadline (status 'stopped', not marked done)."""
     import fcntl
     import importlib
 
@@ -413,11 +420,15 @@ def run_one(spec: RunSpec) -> dict:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if is_done(spec):
             return {"run_dir": spec.run_dir, "status": "skipped"}
+        if spec.deadline is not None and time.time() >= spec.deadline:  # not started: the launch's time is up
+            return {"run_dir": spec.run_dir, "status": "stopped", "wall_s": 0.0}
+        module = importlib.import_module(f"dsac.{spec.algo}")
         write_json(run_dir / "overrides.json", {**spec.overrides, "seed": spec.seed})
         argv = ["--env", spec.env, "--total-steps", str(spec.total_steps), "--run-dir", str(run_dir),
                 "--checkpoint-every", str(spec.checkpoint_every), "--config", str(run_dir / "overrides.json"),
                 "--eval-episodes", str(spec.eval_episodes), "--threads", str(spec.threads), "--no-progress"]
-        module = importlib.import_module(f"dsac.{spec.algo}")
+        if spec.deadline is not None:  # what is left of it, in the agent CLI's minutes
+            argv += ["--time-limit", f"{max(0.0, spec.deadline - time.time()) / 60.0:.3f}"]
         # line-buffered: what the agent prints (e.g. "resuming ... from step N") is in run.log at once
         with open(run_dir / "run.log", "a", buffering=1) as log, contextlib.redirect_stdout(log), \
                 contextlib.redirect_stderr(log):
@@ -427,7 +438,9 @@ def run_one(spec: RunSpec) -> dict:
             print(malloc, flush=True)
             try:
                 module.main(argv)
-            except SystemExit as err:  # argparse errors
+            except SystemExit as err:  # argparse errors, or --time-limit's stop
+                if err.code == STOPPED:
+                    return {"run_dir": spec.run_dir, "status": "stopped", "wall_s": time.time() - start}
                 if err.code not in (0, None):
                     raise RuntimeError(f"dsac.{spec.algo} CLI exited with {err.code}; "
                                        f"see {run_dir}/run.log") from None
@@ -607,7 +620,8 @@ def check_specs(runs: list[RunSpec]) -> None:
 def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = True) -> dict:
     """Run every spec not done yet on `executor`.
 
-    Returns {'done': [run dirs], 'skipped': [run dirs], 'failed': {run dir: error}}."""
+    Returns {'done': [run dirs], 'skipped': [run dirs], 'stopped': [run dirs], 'failed': {run dir: error}};
+    stopped runs reached their spec's deadline before the end (`run_one`)."""
     from tqdm.auto import tqdm
 
     check_specs(runs)
@@ -617,11 +631,12 @@ def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = 
                      for r in runs})
     bar = tqdm(total=sum(r.total_steps for r in runs), initial=seen.total(), unit="step", dynamic_ncols=True,
                disable=not progress, desc="env steps", smoothing=0.05)
-    done, failed = [], {}
+    done, stopped, failed = [], [], {}
 
     def postfix(running: int) -> None:
         bar.set_postfix_str(f"runs {len(done) + len(skipped)}/{len(runs)} done, {running} running, "
-                            f"{len(failed)} failed", refresh=False)
+                            f"{len(failed)} failed" + (f", {len(stopped)} stopped" if stopped else ""),
+                            refresh=False)
 
     futures = dict(zip(submit_all(executor, run_one, todo), todo, strict=True))
     pending = set(futures)
@@ -633,9 +648,13 @@ def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = 
             for future in finished:
                 spec = futures[future]
                 try:
-                    future.result()
-                    done.append(spec.run_dir)
-                    steps = spec.total_steps
+                    result = future.result()
+                    if isinstance(result, dict) and result.get("status") == "stopped":
+                        stopped.append(spec.run_dir)
+                        steps = min(last_step(spec.run_dir), spec.total_steps)
+                    else:
+                        done.append(spec.run_dir)
+                        steps = spec.total_steps
                 except Exception as err:  # noqa: BLE001 - report every failed run at the end
                     failed[spec.run_dir] = f"{type(err).__name__}: {err}"
                     steps = min(last_step(spec.run_dir), spec.total_steps)
@@ -664,7 +683,7 @@ def launch(runs: list[RunSpec], executor, poll_s: float = 1.0, progress: bool = 
     finally:
         bar.close()
     executor.shutdown(wait=True)
-    return {"done": done, "skipped": [r.run_dir for r in skipped], "failed": failed}
+    return {"done": done, "skipped": [r.run_dir for r in skipped], "stopped": stopped, "failed": failed}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -697,6 +716,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mkl-intel-path", action="store_true",
                    help="make torch's MKL take its Intel code path in each run (scripts/mkl_intel_path.py): "
                         "about 2x the matmul speed on AMD CPUs, and other float bits there; none on Intel")
+    p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                   help="stop each run at its first episode end after this many minutes from now, with a "
+                        "checkpoint there, and start no run after it; the next launch continues them")
     p.add_argument("--launcher", choices=("local", "submitit"), default="local")
     p.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -736,7 +758,11 @@ def main(argv=None) -> int:
         runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    settings = dict(threads=args.threads, reuse_memory=args.malloc_reuse, mkl_intel_path=args.mkl_intel_path)
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit(f"experiment: --time-limit must be > 0 minutes, got {args.time_limit}")
+    deadline = None if args.time_limit is None else time.time() + 60.0 * args.time_limit
+    settings = dict(threads=args.threads, reuse_memory=args.malloc_reuse, mkl_intel_path=args.mkl_intel_path,
+                    deadline=deadline)
     runs = [replace(r, **settings) for r in runs]
     if args.dry_run:
         for r in runs:
@@ -764,11 +790,14 @@ def main(argv=None) -> int:
                          progress=not args.no_progress)
     except KeyboardInterrupt:
         return 130
+    stopped = (f", {len(summary['stopped'])} stopped at the time limit (re-run to continue them)"
+               if summary["stopped"] else "")
     print(f"experiment {name}: {len(summary['done'])} runs done, {len(summary['skipped'])} skipped (already "
-          f"done), {len(summary['failed'])} failed; results in {Path(args.results).resolve() / name}")
+          f"done), {len(summary['failed'])} failed{stopped}; results in "
+          f"{Path(args.results).resolve() / name}")
     for run_dir, error in summary["failed"].items():
         print(f"  failed: {run_dir}: {error}")
-    return 1 if summary["failed"] else 0
+    return 1 if summary["failed"] else STOPPED if summary["stopped"] else 0
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ An agent exported by `dsac` without an entry fails `test_every_agent_has_a_case`
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
@@ -51,6 +53,12 @@ STEPS = 400
 def make(name, seed=0, **extra):
     env, tiny, _, _ = CASES[name]
     return getattr(dsac, name)(env, seed=seed, **{**tiny, **extra})
+
+
+@functools.cache
+def reference_run(name):
+    """make(name) after 2 * STEPS steps without a run dir, shared by the tests that only read it."""
+    return make(name).learn(2 * STEPS)
 
 
 def flat_state(obj, prefix="", skip=("elapsed",)):
@@ -201,7 +209,7 @@ def metrics_rows(run_dir):
 @pytest.mark.parametrize("name", AGENTS)
 def test_bit_identical_continuation(name, tmp_path):
     total = 2 * STEPS
-    reference = make(name).learn(total)
+    reference = reference_run(name)
     # an episode boundary somewhere in the middle
     ends = [s for s, _, _ in reference.episodes if STEPS // 2 <= s <= total - 50]
     assert ends, "no episode ended in the window; lengthen the test run"
@@ -220,6 +228,37 @@ def test_bit_identical_continuation(name, tmp_path):
     # logging (and its interval) changes nothing but the statistics waiting for the next row
     assert_states_equal(reference.state_dict(), logged.state_dict(), skip=("elapsed", "pending_metrics"))
     assert len(metrics_rows(tmp_path / "ref")) == total // log
+    assert metrics_rows(tmp_path / "cut") == metrics_rows(tmp_path / "ref")
+
+
+class Killed(Exception):
+    """Raised by a callback: the run ends as a killed one does, without learn's final checkpoint."""
+
+
+def kill_at(step: int):
+    def callback(agent):
+        if agent.num_timesteps >= step:
+            raise Killed
+    return callback
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_a_periodic_checkpoint_at_a_metrics_row_resumes_to_the_same_rows(name, tmp_path):
+    # Cruise-control episodes last 1000 steps, as many as a metrics row: the periodic checkpoint often falls
+    # on a row's step. It must be written after that row, or the statistics logged in it would be logged
+    # again in the next row of the resumed run.
+    total = 2 * STEPS
+    ends = [s for s, _, _ in reference_run(name).episodes if STEPS // 2 <= s <= STEPS]
+    assert ends, "no episode ended in the window; lengthen the test run"
+    k = ends[0]
+    make(name).learn(total, run_dir=tmp_path / "ref", log_interval=k)  # rows at k and 2k
+    with pytest.raises(Killed):
+        make(name).learn(total, run_dir=tmp_path / "cut", log_interval=k, checkpoint_every=k,
+                         callback=kill_at(k + 5))
+    resumed = getattr(dsac, name).load(tmp_path / "cut" / "checkpoint.pt")
+    assert resumed.num_timesteps == k
+    resumed.learn(total - k, run_dir=tmp_path / "cut", log_interval=k)
+    assert len(metrics_rows(tmp_path / "ref")) == total // k >= 2
     assert metrics_rows(tmp_path / "cut") == metrics_rows(tmp_path / "ref")
 
 
@@ -292,6 +331,47 @@ def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp
     assert "no final evaluation" in out.stdout and "nan" not in out.stdout + out.stderr
     out = subprocess.run([*base, "--eval-episodes", "-1"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and "--eval-episodes must be >= 0" in out.stderr
+
+
+def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_uninterrupted_one(tmp_path):
+    # cli_main is one function copied into every agent file (test_copies), so DQN stands for all
+    import dsac.dqn
+
+    env, tiny, _, _ = CASES["DQN"]
+    flags = [x for k, v in tiny.items() for x in ("--" + k.replace("_", "-"), str(v))
+             if not isinstance(v, tuple)]
+    total = 3000
+
+    def argv(run_dir, *extra):
+        return ["--env", env, "--run-dir", str(run_dir), "--no-progress", "--checkpoint-every", "1000",
+                "--eval-episodes", "1", "--total-steps", str(total), *flags, *extra]
+
+    def rows(path, keep):
+        with open(path, newline="") as f:
+            return [[row[i] for i in keep] for row in csv.reader(f)]
+
+    dsac.dqn.main(argv(tmp_path / "ref"))
+    cut = tmp_path / "cut"
+    with pytest.raises(SystemExit) as stop:
+        dsac.dqn.main(argv(cut, "--time-limit", "0.005"))  # 0.3 s: thousands of steps take longer
+    assert stop.value.code == 75
+    step = torch.load(cut / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
+    assert 0 < step < total
+    assert int(rows(cut / "episodes.csv", [0])[-1][0]) == step  # stopped where an episode ended
+    assert not (cut / "learning_curve.png").exists()  # no final plot or evaluation yet
+    dsac.dqn.main(argv(cut))  # resumes
+    ref = tmp_path / "ref"
+    assert rows(cut / "episodes.csv", [0, 1, 2]) == rows(ref / "episodes.csv", [0, 1, 2])
+    assert rows(cut / "metrics.csv", [0, 2, 3, 4, 6]) == rows(ref / "metrics.csv", [0, 2, 3, 4, 6])
+    weights = [torch.load(d / "checkpoint.pt", weights_only=True)["q_net"] for d in (ref, cut)]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+    with pytest.raises(SystemExit) as stop:  # no time left: nothing is trained
+        dsac.dqn.main(argv(tmp_path / "none", "--time-limit", "0"))
+    assert stop.value.code == 75 and not (tmp_path / "none" / "checkpoint.pt").exists()
+    with pytest.raises(SystemExit) as bad:
+        dsac.dqn.main(argv(tmp_path / "bad", "--time-limit", "nan"))
+    assert bad.value.code == 2
 
 
 @pytest.mark.parametrize("name", AGENTS)

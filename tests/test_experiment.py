@@ -387,6 +387,39 @@ def test_mkl_intel_path_reaches_each_run_and_run_log_names_it(tmp_path):
     assert "mkl_intel_path" not in json.loads((run_dir / "spec.json").read_text())  # per launch: run.log
 
 
+def test_time_limit_stops_the_runs_and_the_next_launch_continues_them(tmp_path):
+    import torch
+
+    steps = 10**6  # a run of the tiny DQN outlasts both launches
+    limit_s = 12  # leaves the worker its start-up (about 3-5 s on a loaded machine)
+    cmd = [sys.executable, str(SCRIPT), "--name", "lim", "--results", str(tmp_path), "--algos", "dqn",
+           "--envs", "cartpole", "--seeds", "2", "--total-steps", str(steps), "--checkpoint-every", "10000",
+           "--eval-episodes", "1", "--workers", "1", "--time-limit", str(limit_s / 60), "--no-progress",
+           *TINY]
+    first, second = run_dirs(tmp_path, "lim")
+    stops = []
+    for launch in range(2):
+        started = time.time()
+        proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+        assert proc.returncode == experiment.STOPPED == 75, proc.stdout + proc.stderr
+        assert "0 runs done, 0 skipped (already done), 0 failed, 2 stopped at the time limit" in proc.stdout
+        assert not (first / "done.json").exists() and not (second / "done.json").exists()
+        # the first run stopped at an episode end after the limit, with a checkpoint there
+        step = torch.load(first / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
+        assert experiment.last_step(first) == step
+        assert os.path.getmtime(first / "checkpoint.pt") >= started + limit_s
+        log = (first / "run.log").read_text()
+        assert len(launch_lines(first)) == launch + 1 and " --time-limit " in launch_lines(first)[-1]
+        assert log.count("stopped at step") == launch + 1
+        if launch:  # the second launch went on from the first one's stop
+            assert f"resuming {first} from step {stops[0]}" in log and step > stops[0]
+        stops.append(step)
+        # the second run would have started after the limit: it was not started at all
+        assert launch_lines(second) == [] and not (second / "checkpoint.pt").exists()
+    with pytest.raises(subprocess.CalledProcessError):  # a limit must leave time
+        subprocess.run([*cmd, "--time-limit", "0"], timeout=120, cwd=ROOT, capture_output=True, check=True)
+
+
 def test_failed_run_is_reported_and_the_others_finish(tmp_path):
     cmd = [sys.executable, str(SCRIPT), "--name", "bad", "--results", str(tmp_path), "--algos", "dqn",
            "--envs", "cartpole", "pendulum", "--total-steps", "300", "--checkpoint-every", "100",
