@@ -758,8 +758,9 @@ def main(argv=None) -> int:
         runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    if args.time_limit is not None and not args.time_limit > 0:
-        raise SystemExit(f"experiment: --time-limit must be > 0 minutes, got {args.time_limit}")
+    if args.time_limit is not None and not 0 < args.time_limit < float("inf"):
+        raise SystemExit(f"experiment: --time-limit must be a finite number of minutes > 0, "
+                         f"got {args.time_limit}")
     deadline = None if args.time_limit is None else time.time() + 60.0 * args.time_limit
     settings = dict(threads=args.threads, reuse_memory=args.malloc_reuse, mkl_intel_path=args.mkl_intel_path,
                     deadline=deadline)

@@ -416,8 +416,10 @@ def test_time_limit_stops_the_runs_and_the_next_launch_continues_them(tmp_path):
         stops.append(step)
         # the second run would have started after the limit: it was not started at all
         assert launch_lines(second) == [] and not (second / "checkpoint.pt").exists()
-    with pytest.raises(subprocess.CalledProcessError):  # a limit must leave time
-        subprocess.run([*cmd, "--time-limit", "0"], timeout=120, cwd=ROOT, capture_output=True, check=True)
+    for bad in ("0", "inf", "nan"):  # a limit must leave time, and end
+        proc = subprocess.run([*cmd, "--time-limit", bad], timeout=120, cwd=ROOT, capture_output=True,
+                              text=True)
+        assert proc.returncode == 1 and "--time-limit must be a finite number of minutes > 0" in proc.stderr
 
 
 def test_failed_run_is_reported_and_the_others_finish(tmp_path):
