@@ -18,7 +18,9 @@ than `--grace-s` and is retried once by a later worker. The workers of `--worker
 command: Ctrl-C or `kill -INT` marks their running trials FAIL, and they die with it (Linux) if it is killed.
 A worker stopped mid-write (SIGINT inside a storage call, or SIGKILLed after the grace time) can leave its
 trial RUNNING: each trial records its worker (`user_attrs["worker"]`: host, pid) as its first write, and
-the launcher marks FAIL what its own stopped workers left RUNNING (`fail_trials_of`).
+the launcher marks FAIL what its own stopped workers left RUNNING (`fail_trials_of`). `--timeout MINUTES`
+ends a launch on time instead: its workers start no trial after that many minutes from the launch (optuna's
+`timeout`), and the trials running then finish.
 
 After every finished trial, the best configuration so far is written to
 `results/tune/<study>/best.json`: only config fields (tuples as JSON lists, without `seed`), which every
@@ -385,8 +387,10 @@ def run_worker(args) -> None:
     study = load_study(args)
     out_dir = Path(args.out or Path("results") / "tune" / study_name(args))
     if args.n_trials > 0:
-        study.optimize(make_objective(args, fixed), n_trials=args.n_trials, catch=(FloatingPointError,),
-                       callbacks=[lambda st, tr: write_best(st, out_dir)], gc_after_trial=True)
+        timeout_s = None if args.deadline is None else max(0.0, args.deadline - time.time())
+        study.optimize(make_objective(args, fixed), n_trials=args.n_trials, timeout=timeout_s,
+                       catch=(FloatingPointError,), callbacks=[lambda st, tr: write_best(st, out_dir)],
+                       gc_after_trial=True)
     path = write_best(study, out_dir)
     states = {}
     for t in study.get_trials(deepcopy=False):
@@ -435,6 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-trials", type=int, default=20,
                    help="trials this worker runs (0: only write best.json)")
     p.add_argument("--workers", type=int, default=1, help="worker processes started by this command")
+    p.add_argument("--timeout", type=float, default=None, metavar="MINUTES",
+                   help="start no trial after this many minutes from now (running trials finish)")
+    p.set_defaults(deadline=None)  # time.time() of the --timeout, set by main for all of its workers
     p.add_argument("--total-steps", type=int, default=50_000, help="env steps per trial")
     p.add_argument("--eval-every", type=int, default=5_000,
                    help="env steps between evaluations (pruning points)")
@@ -464,7 +471,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.timeout is not None and not 0 < args.timeout < float("inf"):
+        parser.error(f"--timeout must be a finite number of minutes > 0, got {args.timeout}")
+    # one deadline for all the workers of this launch, which start at different times
+    args.deadline = None if args.timeout is None else time.time() + 60.0 * args.timeout
     if args.workers <= 1:
         run_worker(args)
         return 0

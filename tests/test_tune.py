@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -96,6 +97,27 @@ def test_pruning_on_intermediate_evaluations(tmp_path, monkeypatch):
     best = json.loads((tmp_path / "out" / "best.json").read_text())
     assert best == study.best_trial.user_attrs["config"] and "seed" not in best
     assert best["hidden_sizes"] == [16, 16] and best["buffer_size"] == 400
+
+
+def test_timeout_starts_no_trial_after_it(tmp_path):
+    storage = f"sqlite:///{tmp_path / 't.db'}"
+    started = time.time()
+    limit_s = 20  # the worker's start-up took up to 8 s on a loaded machine, the first trial 4 s
+    proc = subprocess.run(command(storage, tmp_path / "out", 1000, "--timeout", str(limit_s / 60)), cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    trials = optuna.load_study(study_name="dqn-cartpole", storage=storage).trials
+    assert 1 <= len(trials) < 1000
+    # every trial started before the limit (optuna checks it before asking for a trial, whose start the
+    # storage records a moment later); the one running then finished (or was pruned)
+    starts = [t.datetime_start.timestamp() - started for t in trials]
+    assert max(starts) < limit_s + 2, starts
+    finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    assert all(t.state in finished for t in trials), [t.state for t in trials]
+    for bad in ("0", "inf"):
+        proc = subprocess.run(command(storage, tmp_path / "out", 1, "--timeout", bad), cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "--timeout must be a finite number of minutes > 0" in proc.stderr
 
 
 @pytest.fixture(scope="module")
