@@ -247,10 +247,10 @@ def test_a_periodic_checkpoint_at_a_metrics_row_resumes_to_the_same_rows(name, t
     # Cruise-control episodes last 1000 steps, as many as a metrics row: the periodic checkpoint often falls
     # on a row's step. It must be written after that row, or the statistics logged in it would be logged
     # again in the next row of the resumed run.
-    total = 2 * STEPS
-    ends = [s for s, _, _ in reference_run(name).episodes if STEPS // 2 <= s <= STEPS]
+    ends = [s for s, _, _ in make(name).learn(STEPS // 2).episodes if STEPS // 4 <= s]
     assert ends, "no episode ended in the window; lengthen the test run"
-    k = ends[0]
+    k = ends[0]  # after learning_starts: the row at k averages updates
+    total = 2 * k
     make(name).learn(total, run_dir=tmp_path / "ref", log_interval=k)  # rows at k and 2k
     with pytest.raises(Killed):
         make(name).learn(total, run_dir=tmp_path / "cut", log_interval=k, checkpoint_every=k,
