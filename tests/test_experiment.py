@@ -390,32 +390,32 @@ def test_mkl_intel_path_reaches_each_run_and_run_log_names_it(tmp_path):
 def test_time_limit_stops_the_runs_and_the_next_launch_continues_them(tmp_path):
     import torch
 
-    steps = 10**6  # a run of the tiny DQN outlasts both launches
-    limit_s = 12  # leaves the worker its start-up (about 3-5 s on a loaded machine)
-    cmd = [sys.executable, str(SCRIPT), "--name", "lim", "--results", str(tmp_path), "--algos", "dqn",
-           "--envs", "cartpole", "--seeds", "2", "--total-steps", str(steps), "--checkpoint-every", "10000",
-           "--eval-episodes", "1", "--workers", "1", "--time-limit", str(limit_s / 60), "--no-progress",
-           *TINY]
+    limit_s = 20  # leaves the worker its start-up (5-11 s measured with 4 busy threads on 2 cores)
+    base = [sys.executable, str(SCRIPT), "--name", "lim", "--results", str(tmp_path), "--algos", "dqn",
+            "--envs", "cartpole", "--checkpoint-every", "10000", "--eval-episodes", "1", "--workers", "1",
+            "--no-progress", *TINY]
+    cmd = [*base, "--seeds", "2", "--total-steps", str(10**6), "--time-limit", str(limit_s / 60)]
     first, second = run_dirs(tmp_path, "lim")
-    stops = []
-    for launch in range(2):
-        started = time.time()
-        proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
-        assert proc.returncode == experiment.STOPPED == 75, proc.stdout + proc.stderr
-        assert "0 runs done, 0 skipped (already done), 0 failed, 2 stopped at the time limit" in proc.stdout
-        assert not (first / "done.json").exists() and not (second / "done.json").exists()
-        # the first run stopped at an episode end after the limit, with a checkpoint there
-        step = torch.load(first / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
-        assert experiment.last_step(first) == step
-        assert os.path.getmtime(first / "checkpoint.pt") >= started + limit_s
-        log = (first / "run.log").read_text()
-        assert len(launch_lines(first)) == launch + 1 and " --time-limit " in launch_lines(first)[-1]
-        assert log.count("stopped at step") == launch + 1
-        if launch:  # the second launch went on from the first one's stop
-            assert f"resuming {first} from step {stops[0]}" in log and step > stops[0]
-        stops.append(step)
-        # the second run would have started after the limit: it was not started at all
-        assert launch_lines(second) == [] and not (second / "checkpoint.pt").exists()
+    started = time.time()
+    proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == experiment.STOPPED == 75, proc.stdout + proc.stderr
+    assert "0 runs done, 0 skipped (already done), 0 failed, 2 stopped at the time limit" in proc.stdout
+    assert not (first / "done.json").exists() and not (second / "done.json").exists()
+    # the first run (10^6 steps) stopped at an episode end after the limit, with a checkpoint there
+    step = torch.load(first / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
+    assert 0 < step == experiment.last_step(first)
+    assert os.path.getmtime(first / "checkpoint.pt") >= started + limit_s
+    (launch,) = launch_lines(first)
+    assert " --time-limit " in launch and "stopped at step" in (first / "run.log").read_text()
+    # the second one would have started after the limit: it was not started at all
+    assert launch_lines(second) == [] and not (second / "checkpoint.pt").exists()
+
+    # the next launch (here: seed 0, to 300 steps past the stop) goes on from the stop
+    proc = subprocess.run([*base, "--seeds", "0-0", "--total-steps", str(step + 300)], timeout=300, cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"resuming {first} from step {step}" in (first / "run.log").read_text()
+    assert experiment.finished(first, step + 300)
     for bad in ("0", "inf", "nan"):  # a limit must leave time, and end
         proc = subprocess.run([*cmd, "--time-limit", bad], timeout=120, cwd=ROOT, capture_output=True,
                               text=True)
