@@ -1129,14 +1129,14 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
     remaining = args.total_steps - agent.num_timesteps
     if remaining > 0 and (stop_time is None or time.monotonic() < stop_time):
         def in_time(learner) -> bool:  # False (stop) at an episode end after the limit
-            return stop_time is None or learner._obs is not None or time.monotonic() < stop_time
+            return learner._obs is not None or time.monotonic() < stop_time
 
         agent.learn(remaining, progress_bar=not args.no_progress, run_dir=run_dir,
-                    checkpoint_every=args.checkpoint_every, callback=in_time)
+                    checkpoint_every=args.checkpoint_every, callback=None if stop_time is None else in_time)
     if agent.num_timesteps < args.total_steps:
         print(f"{name}: stopped at step {agent.num_timesteps} of {args.total_steps} (--time-limit "
               f"{args.time_limit:g} min); re-run the same command to resume from {checkpoint}")
-        raise SystemExit(75)
+        raise SystemExit(os.EX_TEMPFAIL)  # 75: stopped, run it again
     plot_learning_curve(run_dir, f"{name} on {args.env} (seed {agent.config.seed})")
     if args.eval_episodes:
         returns = agent.evaluate(args.eval_episodes)

@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import functools
 import json
+import os
 import subprocess
 import sys
 import warnings
@@ -333,7 +334,8 @@ def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp
     assert out.returncode == 2 and "--eval-episodes must be >= 0" in out.stderr
 
 
-def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_uninterrupted_one(tmp_path):
+def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_uninterrupted_one(
+        tmp_path, monkeypatch):
     # cli_main is one function copied into every agent file (test_copies), so DQN stands for all
     import dsac.dqn
 
@@ -350,11 +352,20 @@ def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_unint
         with open(path, newline="") as f:
             return [[row[i] for i in keep] for row in csv.reader(f)]
 
+    callbacks = []  # what cli_main passes to learn: nothing without a limit (no call per env step)
+    learn = dsac.dqn.DQN.learn
+
+    def spy(self, *args, **kwargs):
+        callbacks.append(kwargs.get("callback"))
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(dsac.dqn.DQN, "learn", spy)
     dsac.dqn.main(argv(tmp_path / "ref"))
     cut = tmp_path / "cut"
     with pytest.raises(SystemExit) as stop:
         dsac.dqn.main(argv(cut, "--time-limit", "0.005"))  # 0.3 s: thousands of steps take longer
-    assert stop.value.code == 75
+    assert stop.value.code == os.EX_TEMPFAIL == 75
+    assert callbacks[0] is None and callable(callbacks[1])
     step = torch.load(cut / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
     assert 0 < step < total
     assert int(rows(cut / "episodes.csv", [0])[-1][0]) == step  # stopped where an episode ended
