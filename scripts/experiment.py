@@ -98,7 +98,16 @@ class RunSpec:
 
 
 LAUNCH_SETTINGS = ("threads", "reuse_memory", "mkl_intel_path", "deadline")
-STOPPED = 75  # the agent CLI's exit status when --time-limit stopped it (EX_TEMPFAIL: run it again)
+STOPPED = os.EX_TEMPFAIL  # 75, the agent CLI's exit status when --time-limit stopped it (run it again)
+
+
+def deadline_after(minutes: float | None) -> float | None:
+    """The `time.time()` that is `minutes` from now (None: no limit); ValueError unless 0 < minutes < inf."""
+    if minutes is None:
+        return None
+    if not 0 < minutes < float("inf"):  # also refuses nan
+        raise ValueError(f"must be a finite number of minutes > 0, got {minutes}")
+    return time.time() + 60.0 * minutes
 
 
 def parse_value(text: str):
@@ -758,10 +767,10 @@ def main(argv=None) -> int:
         runs = build_runs(groups_from(file_data, cli_values(args)), name, args.results)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    if args.time_limit is not None and not 0 < args.time_limit < float("inf"):
-        raise SystemExit(f"experiment: --time-limit must be a finite number of minutes > 0, "
-                         f"got {args.time_limit}")
-    deadline = None if args.time_limit is None else time.time() + 60.0 * args.time_limit
+    try:
+        deadline = deadline_after(args.time_limit)
+    except ValueError as err:
+        raise SystemExit(f"experiment: --time-limit {err}") from None
     settings = dict(threads=args.threads, reuse_memory=args.malloc_reuse, mkl_intel_path=args.mkl_intel_path,
                     deadline=deadline)
     runs = [replace(r, **settings) for r in runs]

@@ -45,8 +45,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-# Shared with experiment.py: one parser for --set, one allocator setting, one way to stop workers.
+# Shared with experiment.py: the --set parser, the allocator setting, stopping workers, the deadline.
 from experiment import (  # noqa: E402
+    deadline_after,
     die_with_parent,
     interrupt_workers,
     parse_assignment,
@@ -473,10 +474,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.timeout is not None and not 0 < args.timeout < float("inf"):
-        parser.error(f"--timeout must be a finite number of minutes > 0, got {args.timeout}")
-    # one deadline for all the workers of this launch, which start at different times
-    args.deadline = None if args.timeout is None else time.time() + 60.0 * args.timeout
+    try:  # one deadline for all the workers of this launch, which start at different times
+        args.deadline = deadline_after(args.timeout)
+    except ValueError as err:
+        parser.error(f"--timeout {err}")
     if args.workers <= 1:
         run_worker(args)
         return 0
