@@ -111,20 +111,26 @@ def _speeds(info: dict) -> dict:
     return {key: info.get(key, "") for key in ("speed", "target_speed")}
 
 
+def sweep_first_action(agent, space, obs: np.ndarray, a_pi: np.ndarray, grid: int):
+    """The critic along the first action dimension at `obs`, the others at the actor's `a_pi` (d,).
+
+    Returns the swept values (G,) and the critic's value of each (G,)."""
+    sweep = np.linspace(space.low[0], space.high[0], grid, dtype=np.float32)  # (G,)
+    candidates = np.repeat(a_pi[None], grid, axis=0)  # (G, d)
+    candidates[:, 0] = sweep
+    return sweep, critic_value(agent, np.repeat(obs[None], grid, axis=0), candidates)
+
+
 def probe(agent, env, controller, env_seed: int, grid: int) -> list[dict]:
     """One greedy episode; one row per step (see the module docstring)."""
-    space = env.action_space
-    sweep = np.linspace(space.low[0], space.high[0], grid, dtype=np.float32)  # (G,)
     obs, info = env.reset(seed=env_seed)
     rows, done, step = [], False, 0
     while not done:
         obs = np.asarray(obs, dtype=np.float32)
         a_pi = np.asarray(agent.predict(obs, deterministic=True)[0], dtype=np.float32).reshape(-1)  # (d,)
         a_ctrl = np.asarray(controller(obs), dtype=np.float32).reshape(-1)
-        candidates = np.repeat(a_pi[None], grid, axis=0)  # (G, d): the first dimension swept
-        candidates[:, 0] = sweep
         q_pair = critic_value(agent, np.stack([obs, obs]), np.stack([a_pi, a_ctrl]))
-        q_sweep = critic_value(agent, np.repeat(obs[None], grid, axis=0), candidates)  # (G,)
+        sweep, q_sweep = sweep_first_action(agent, env.action_space, obs, a_pi, grid)  # (G,), (G,)
         row = {"step": step, "distance": info.get("distance", ""), **_speeds(info), "a_pi": float(a_pi[0]),
                "a_ctrl": float(a_ctrl[0]), "q_pi": float(q_pair[0]), "q_ctrl": float(q_pair[1]),
                "argmax": float(sweep[q_sweep.argmax()]), "q_max": float(q_sweep.max()),
@@ -193,15 +199,11 @@ def print_states(agent, observations: np.ndarray, grid: int) -> None:
             print(f"| {', '.join(f'{v:g}' for v in o)} | {int(a)} | {int(row.argmax())} | {gap:.3f} | "
                   f"{' '.join(f'{v:.2f}' for v in row)} |")
         return
-    space = agent.env.action_space
-    sweep = np.linspace(space.low[0], space.high[0], grid, dtype=np.float32)  # (G,)
     print("| obs | a_pi | q(s, a_pi) | critic argmax | q max |")
     print("|---|---|---|---|---|")
     for o in observations:
         a_pi = np.asarray(agent.predict(o, deterministic=True)[0], dtype=np.float32).reshape(-1)  # (d,)
-        candidates = np.repeat(a_pi[None], grid, axis=0)  # (G, d)
-        candidates[:, 0] = sweep
-        q_sweep = critic_value(agent, np.repeat(o[None], grid, axis=0), candidates)  # (G,)
+        sweep, q_sweep = sweep_first_action(agent, agent.env.action_space, o, a_pi, grid)  # (G,), (G,)
         q_pi = float(critic_value(agent, o[None], a_pi[None])[0])
         print(f"| {', '.join(f'{v:g}' for v in o)} | {a_pi[0]:+.3f} | {q_pi:.2f} | "
               f"{sweep[q_sweep.argmax()]:+.3f} | {q_sweep.max():.2f} |")

@@ -41,7 +41,7 @@ def by_hand(agent, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("cls", [SAC, QRSAC, IQNSAC], ids=lambda c: c.__name__)
-def test_probe_rates_the_actor_and_the_controller_with_the_actors_objective(tmp_path, cls):
+def test_probe_rates_the_actor_and_the_controller_with_the_actors_objective(tmp_path, capsys, cls):
     run_dir = tmp_path / "run"
     cls("lanekeeping", seed=3, **TINY[cls]).learn(150, run_dir=run_dir)
     agent = cls.load(run_dir / "checkpoint.pt")
@@ -72,6 +72,13 @@ def test_probe_rates_the_actor_and_the_controller_with_the_actors_objective(tmp_
     probe_critic.main([str(run_dir), "--grid", "5", "--out", str(tmp_path / "out")])
     written = list(csv.DictReader(open(tmp_path / "out" / "probe.csv")))
     assert len(written) == len(rows) and list(written[0]) == list(probe_critic.FIELDS)
+
+    capsys.readouterr()
+    probe_critic.main([str(run_dir), "--grid", "9", "--obs", ",".join(f"{v:g}" for v in obs0)])
+    cells = [c.strip() for c in capsys.readouterr().out.splitlines()[2].strip("|").split("|")]
+    assert float(cells[1]) == pytest.approx(rows[0]["a_pi"], abs=6e-4)
+    assert float(cells[3]) == pytest.approx(rows[0]["argmax"], abs=6e-4)  # the same sweep as the episode's
+    assert float(cells[4]) == pytest.approx(rows[0]["q_max"], abs=6e-3)
 
 
 DISCRETE_COMMON = dict(buffer_size=500, learning_starts=64, batch_size=32)
