@@ -10,6 +10,7 @@ import csv
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -390,18 +391,24 @@ def test_mkl_intel_path_reaches_each_run_and_run_log_names_it(tmp_path):
 def test_time_limit_stops_the_runs_and_the_next_launch_continues_them(tmp_path):
     import torch
 
-    limit_s = 20  # leaves the worker its start-up (5-11 s measured with 4 busy threads on 2 cores)
     base = [sys.executable, str(SCRIPT), "--name", "lim", "--results", str(tmp_path), "--algos", "dqn",
             "--envs", "cartpole", "--checkpoint-every", "10000", "--eval-episodes", "1", "--workers", "1",
             "--no-progress", *TINY]
-    cmd = [*base, "--seeds", "2", "--total-steps", str(10**6), "--time-limit", str(limit_s / 60)]
     first, second = run_dirs(tmp_path, "lim")
-    started = time.time()
-    proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == experiment.STOPPED == 75, proc.stdout + proc.stderr
-    assert "0 runs done, 0 skipped (already done), 0 failed, 2 stopped at the time limit" in proc.stdout
-    assert not (first / "done.json").exists() and not (second / "done.json").exists()
+    # 20 s leave the worker its start-up (5-11 s with 4 busy threads on 2 cores); 60 s only where the start-up
+    # took longer (once beside a two-thread training), so that the first run began after the limit
+    for limit_s in (20, 60):
+        shutil.rmtree(tmp_path / "lim", ignore_errors=True)
+        cmd = [*base, "--seeds", "2", "--total-steps", str(10**6), "--time-limit", str(limit_s / 60)]
+        started = time.time()
+        proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+        assert proc.returncode == experiment.STOPPED == 75, proc.stdout + proc.stderr
+        assert "0 runs done, 0 skipped (already done), 0 failed, 2 stopped at the time limit" in proc.stdout
+        assert not (first / "done.json").exists() and not (second / "done.json").exists()
+        if (first / "checkpoint.pt").exists():
+            break
     # the first run (10^6 steps) stopped at an episode end after the limit, with a checkpoint there
+    assert (first / "checkpoint.pt").exists(), (first / "run.log").read_text()
     step = torch.load(first / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
     assert 0 < step == experiment.last_step(first)
     assert os.path.getmtime(first / "checkpoint.pt") >= started + limit_s
