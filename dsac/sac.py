@@ -634,8 +634,10 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
         agent.learn(remaining, progress_bar=not args.no_progress, run_dir=run_dir,
                     checkpoint_every=args.checkpoint_every, callback=None if stop_time is None else in_time)
     if agent.num_timesteps < args.total_steps:
+        again = (f"resume from {checkpoint}" if checkpoint.exists()
+                 else "start it (the limit ran out before training began; nothing was written)")
         print(f"{name}: stopped at step {agent.num_timesteps} of {args.total_steps} (--time-limit "
-              f"{args.time_limit:g} min); re-run the same command to resume from {checkpoint}")
+              f"{args.time_limit:g} min); re-run the same command to {again}")
         raise SystemExit(os.EX_TEMPFAIL)  # 75: stopped, run it again
     plot_learning_curve(run_dir, f"{name} on {args.env} (seed {agent.config.seed})")
     if args.eval_episodes:

@@ -335,7 +335,7 @@ def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp
 
 
 def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_uninterrupted_one(
-        tmp_path, monkeypatch):
+        tmp_path, monkeypatch, capsys):
     # cli_main is one function copied into every agent file (test_copies), so DQN stands for all
     import dsac.dqn
 
@@ -365,6 +365,7 @@ def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_unint
     with pytest.raises(SystemExit) as stop:
         dsac.dqn.main(argv(cut, "--time-limit", "0.005"))  # 0.3 s: thousands of steps take longer
     assert stop.value.code == os.EX_TEMPFAIL == 75
+    assert f"re-run the same command to resume from {cut / 'checkpoint.pt'}" in capsys.readouterr().out
     assert callbacks[0] is None and callable(callbacks[1])
     step = torch.load(cut / "checkpoint.pt", weights_only=True)["counters"]["num_timesteps"]
     assert 0 < step < total
@@ -380,6 +381,8 @@ def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_unint
     with pytest.raises(SystemExit) as stop:  # no time left: nothing is trained
         dsac.dqn.main(argv(tmp_path / "none", "--time-limit", "0"))
     assert stop.value.code == 75 and not (tmp_path / "none" / "checkpoint.pt").exists()
+    assert "re-run the same command to start it (the limit ran out before training began" in \
+        capsys.readouterr().out
     with pytest.raises(SystemExit) as bad:
         dsac.dqn.main(argv(tmp_path / "bad", "--time-limit", "nan"))
     assert bad.value.code == 2
