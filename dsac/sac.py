@@ -378,19 +378,52 @@ def make_config(agent_name: str, config_cls, presets: dict, alias: str | None, o
 
 
 # Copied from dsac.dqn.resolve_env
-def resolve_env(agent_name: str, env) -> tuple[gym.Env, str | None, str | None]:
-    """(env instance, name to rebuild it from or None, preset alias or None) from an alias, id or Env."""
+def resolve_env(agent_name: str, env, env_kwargs: dict | None = None
+                ) -> tuple[gym.Env, str | None, str | None]:
+    """(env instance, name to rebuild it from or None, preset alias or None) from an alias, id or Env.
+
+    `env_kwargs` (checked by `check_env_kwargs`) go to `gymnasium.make` with a name, e.g. a driving env's
+    `{"config": {"speed_reward_scale": 30.0}}`; with an Env instance they are refused (it is built already).
+    """
+    if env_kwargs and not isinstance(env, str):
+        raise TypeError(f"{agent_name}: env_kwargs apply to an env given by name; got a {type(env).__name__} "
+                        "instance, so build it with those arguments instead")
     if isinstance(env, str):
         try:
             env_id = envs.resolve(env)
         except ValueError as err:
             raise ValueError(f"{agent_name}: {err}") from None
         alias = env if env in envs.ALIASES else None
-        return gym.make(env_id), env, alias
+        try:
+            made = gym.make(env_id, **(env_kwargs or {}))
+        except (TypeError, ValueError) as err:  # an argument the env does not take, or a bad value
+            if not env_kwargs:
+                raise
+            raise type(err)(f"{agent_name}: env {env!r} refused env_kwargs {env_kwargs}: {err}") from None
+        return made, env, alias
     if isinstance(env, gym.Env):
         spec_id = env.spec.id if env.spec is not None else None
         return env, spec_id, None
     raise TypeError(f"{agent_name}: env must be an alias, a gymnasium id or a gymnasium.Env, got {type(env)}")
+
+
+# Copied from dsac.dqn.check_env_kwargs
+def check_env_kwargs(agent_name: str, env_kwargs) -> dict:
+    """A copy of `env_kwargs` (None: {}); TypeError unless it is a dict of JSON data with string keys, which
+    config.json and the checkpoint store exactly (a tuple would come back as a list, so it is refused)."""
+    if env_kwargs is None:
+        return {}
+    if not isinstance(env_kwargs, dict):
+        raise TypeError(f"{agent_name}: env_kwargs must be a dict, got {type(env_kwargs).__name__}")
+    try:
+        copied = json.loads(json.dumps(env_kwargs, allow_nan=False))
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{agent_name}: env_kwargs must be JSON data (dicts with string keys, lists, "
+                        f"numbers, strings, booleans, None): {err}") from None
+    if copied != env_kwargs:
+        raise TypeError(f"{agent_name}: env_kwargs must be JSON data: {env_kwargs!r} does not survive a JSON "
+                        f"round trip (it comes back as {copied!r}); use lists for tuples, string keys")
+    return copied
 
 
 # Copied from dsac.dqn.rng_state
@@ -521,7 +554,8 @@ def plot_learning_curve(run_dir, title: str, window: int = 20) -> Path:
 def evaluate_policy(agent, n_episodes: int, seed: int) -> np.ndarray:
     """Returns of `n_episodes` deterministic episodes on a separate env, episode i reset with seed + i."""
     if agent._eval_env is None:
-        agent._eval_env = envs.make(agent.env_name) if agent.env_name else copy.deepcopy(agent.env)
+        agent._eval_env = (envs.make(agent.env_name, **agent.env_kwargs) if agent.env_name
+                           else copy.deepcopy(agent.env))
     env = agent._eval_env
     returns = np.zeros(n_episodes)
     for i in range(n_episodes):
@@ -561,6 +595,10 @@ def build_parser(agent_cls, config_cls) -> argparse.ArgumentParser:
     run = parser.add_argument_group("run")
     run.add_argument("--env", required=True,
                      help=f"alias ({', '.join(sorted(envs.ALIASES))}) or gymnasium id")
+    run.add_argument("--env-kwargs", default=None, metavar="JSON",
+                     help="keyword arguments of gymnasium.make as a JSON object, e.g. "
+                          "'{\"config\": {\"speed_reward_scale\": 30}}' for a driving env (stored with the "
+                          "run; a resumed run keeps its own)")
     run.add_argument("--total-steps", type=int, default=50_000, help="train until this many env steps")
     run.add_argument("--run-dir", default=None, help="results folder (default runs/<env>/<agent>/seed<k>)")
     run.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints")
@@ -608,6 +646,14 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
     if args.time_limit is not None and not math.isfinite(args.time_limit):
         parser.error(f"--time-limit must be a finite number of minutes, got {args.time_limit}")
     stop_time = None if args.time_limit is None else time.monotonic() + 60.0 * args.time_limit
+    env_kwargs = None
+    if args.env_kwargs is not None:
+        try:
+            env_kwargs = json.loads(args.env_kwargs)
+        except json.JSONDecodeError as err:
+            parser.error(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r} ({err})")
+        if not isinstance(env_kwargs, dict):
+            parser.error(f"--env-kwargs must be a JSON object ({{...}}), got {args.env_kwargs!r}")
     field_names = [f.name for f in dataclasses.fields(config_cls)]
     overrides = {}
     if args.config:
@@ -621,11 +667,14 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
     checkpoint = run_dir / "checkpoint.pt"
     if checkpoint.exists() and not args.fresh:
         agent = agent_cls.load(checkpoint)
+        if env_kwargs is not None and env_kwargs != agent.env_kwargs:  # another task: never mix the two
+            parser.error(f"--env-kwargs {json.dumps(env_kwargs)} differ from the env_kwargs of the run in "
+                         f"{run_dir} ({json.dumps(agent.env_kwargs)}); use --fresh to start it over")
         print(f"{name}: resuming {run_dir} from step {agent.num_timesteps} (config from the checkpoint)")
     else:
         for stale in ("checkpoint.pt", "episodes.csv", "metrics.csv", "learning_curve.png"):
             (run_dir / stale).unlink(missing_ok=True)
-        agent = agent_cls(args.env, **overrides)
+        agent = agent_cls(args.env, env_kwargs=env_kwargs, **overrides)
     remaining = args.total_steps - agent.num_timesteps
     if remaining > 0 and (stop_time is None or time.monotonic() < stop_time):
         def in_time(learner) -> bool:  # False (stop) at an episode end after the limit
@@ -657,13 +706,15 @@ def cli_main(agent_cls, config_cls, argv=None) -> None:
 
 
 class SAC:
-    """SAC agent (thesis Algorithm 3.1). `SAC(env, **overrides)`; see `SACConfig` for the fields."""
+    """SAC agent (thesis Algorithm 3.1). `SAC(env, env_kwargs=None, **overrides)`; see `SACConfig` for the
+    fields."""
 
     METRICS = ("step", "time", "critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "steps_per_s",
                "episodes")
 
-    def __init__(self, env, **overrides):
-        self.env, self.env_name, alias = resolve_env("SAC", env)
+    def __init__(self, env, env_kwargs: dict | None = None, **overrides):
+        self.env_kwargs = check_env_kwargs("SAC", env_kwargs)
+        self.env, self.env_name, alias = resolve_env("SAC", env, self.env_kwargs)
         self.config = cfg = make_config("SAC", SACConfig, PRESETS, alias, overrides)
         self._validate()
         self.device = device = torch.device(cfg.device)
@@ -892,8 +943,8 @@ class SAC:
         from tqdm.auto import tqdm
 
         cfg = self.config
-        logger = RunLogger(run_dir, asdict(cfg) | {"agent": "SAC", "env": self.env_name}, self.METRICS,
-                           self.num_timesteps) if run_dir else None
+        run_config = asdict(cfg) | {"agent": "SAC", "env": self.env_name, "env_kwargs": self.env_kwargs}
+        logger = RunLogger(run_dir, run_config, self.METRICS, self.num_timesteps) if run_dir else None
         end = self.num_timesteps + total_steps
         next_checkpoint = (self.num_timesteps // checkpoint_every + 1) * checkpoint_every
         bar = tqdm(total=total_steps, disable=not progress_bar, unit="step", dynamic_ncols=True)
@@ -980,6 +1031,7 @@ class SAC:
             "agent": "SAC",
             "format": 1,
             "env_name": self.env_name,
+            "env_kwargs": json.dumps(self.env_kwargs),
             "config": asdict(self.config),
             "modules": {n: m.state_dict() for n, m in self._modules().items()},
             "optimizers": {n: o.state_dict() for n, o in self._optimizers().items()},
@@ -1006,8 +1058,9 @@ class SAC:
         atomic_torch_save(self.state_dict(), path)
 
     @classmethod
-    def load(cls, path, env=None, load_buffer: bool = True) -> "SAC":
-        """Restore a saved agent. `env` (alias, id or Env) defaults to the one it was trained on.
+    def load(cls, path, env=None, load_buffer: bool = True, env_kwargs: dict | None = None) -> "SAC":
+        """Restore a saved agent. `env` (alias, id or Env) defaults to the one it was trained on; `env_kwargs`
+        default to the checkpoint's where `env` does, else to none (`env_kwargs={}`: the env's defaults).
 
         A checkpoint taken at an episode boundary (the periodic ones are) continues bit-identically; one
         taken mid-episode cannot restore the env's internal state, so the next step starts a new episode.
@@ -1015,10 +1068,13 @@ class SAC:
         state = torch.load(path, weights_only=True)
         if state.get("agent") != "SAC":
             raise ValueError(f"SAC.load: {path} holds a {state.get('agent')!r} checkpoint, not SAC")
-        env = env if env is not None else state["env_name"]
         if env is None:
-            raise ValueError("SAC.load: the checkpoint's env cannot be rebuilt by name; pass env=")
-        agent = cls(env, **state["config"])
+            env = state["env_name"]
+            if env_kwargs is None:  # absent in checkpoints from before env_kwargs: none
+                env_kwargs = json.loads(state.get("env_kwargs", "{}"))
+            if env is None:
+                raise ValueError("SAC.load: the checkpoint's env cannot be rebuilt by name; pass env=")
+        agent = cls(env, env_kwargs=env_kwargs, **state["config"])
         for name, module in agent._modules().items():
             module.load_state_dict(state["modules"][name])
         for name, optimizer in agent._optimizers().items():

@@ -228,6 +228,15 @@ class DrivingEnv(AbstractEnv):
         )
         return config
 
+    def configure(self, config: dict | None) -> None:
+        """highway-env's `configure` (update the config), refusing keys the env does not have: a misspelt key
+        would otherwise be stored and never read, and the run would train on the default task."""
+        unknown = sorted(set(config or {}) - set(self.default_config()))
+        if unknown:
+            raise ValueError(f"{type(self).__name__}: unknown config key(s) {unknown}; valid keys: "
+                             f"{sorted(self.default_config())}")
+        super().configure(config)
+
     # -- spaces --
     def define_spaces(self) -> None:
         if self.observation_type is not None and self.action_type is not None:

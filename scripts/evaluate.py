@@ -14,6 +14,10 @@ records `standstill`, the longest run of steps at rest (below 0.5 m/s) before th
 `line_speed`, the speed [m/s] at the first step past the line (docs/results.md section 3, the standstill
 trap); both are empty on the other envs, and `line_speed` also where the car never reaches the line.
 
+Each run plays on the env it was trained on, built with the run's own env kwargs (`--env-kwargs` of the
+agent CLI); `--env-kwargs JSON` builds it with those instead, e.g. `--env-kwargs '{}'` for the env's defaults,
+so a policy trained on a changed reward can be scored on the standard one.
+
 Writes `<out>/evaluation.csv` (one row per episode) and prints a markdown table per variant: mean return,
 mean length, the end causes with their counts and the median distance where terminated episodes ended.
 Checkpoints are not tracked in git (results/ keeps only CSV and JSON), so this runs where the runs were
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import statistics
 import sys
 from collections import Counter
@@ -82,12 +87,18 @@ def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
             **brake_line_stats(infos)}
 
 
-def evaluate(runs: list[plot.Run], episodes: int, seed: int, deterministic: bool) -> list[dict]:
+def evaluate(runs: list[plot.Run], episodes: int, seed: int, deterministic: bool,
+             env_kwargs: dict | None = None) -> list[dict]:
+    """Rows of `episodes` episodes per run; `env_kwargs` (None: each run's own) build the envs."""
     import dsac
 
     rows = []
     for run in runs:
-        agent = getattr(dsac, run.agent).load(run.run_dir / "checkpoint.pt")
+        agent_cls = getattr(dsac, run.agent)
+        agent = agent_cls.load(run.run_dir / "checkpoint.pt", load_buffer=False)
+        if env_kwargs is not None:
+            agent = agent_cls.load(run.run_dir / "checkpoint.pt", env=agent.env_name, load_buffer=False,
+                                   env_kwargs=env_kwargs)
         for episode in range(episodes):
             result = rollout(agent, agent.env, seed + episode, deterministic)
             rows.append({"env": run.env, "algo": run.algo, "tag": run.tag, "seed": run.seed,
@@ -134,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=5, help="episodes per run (default 5)")
     p.add_argument("--seed", type=int, default=10_000, help="env seed of the first episode (default 10000)")
     p.add_argument("--stochastic", action="store_true", help="sample the policy instead of acting greedily")
+    p.add_argument("--env-kwargs", default=None, metavar="JSON",
+                   help="build every run's env with these gymnasium.make kwargs (a JSON object; '{}': the "
+                        "env's defaults) instead of the run's own")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", default=None, help="folder of evaluation.csv (default <root>/plots)")
     return p
@@ -143,6 +157,16 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.episodes < 1:
         raise SystemExit(f"evaluate: --episodes must be at least 1, got {args.episodes}")
+    env_kwargs = None
+    if args.env_kwargs is not None:
+        try:
+            env_kwargs = json.loads(args.env_kwargs)
+        except json.JSONDecodeError as err:
+            raise SystemExit(f"evaluate: --env-kwargs must be a JSON object, got {args.env_kwargs!r} "
+                             f"({err})") from None
+        if not isinstance(env_kwargs, dict):
+            raise SystemExit(f"evaluate: --env-kwargs must be a JSON object ({{...}}), got "
+                             f"{args.env_kwargs!r}")
     import torch
 
     torch.set_num_threads(args.threads)
@@ -154,7 +178,7 @@ def main(argv=None) -> int:
     if not runs:
         print(f"evaluate: no run dir with checkpoint.pt below {root}", file=sys.stderr)
         return 1
-    rows = evaluate(runs, args.episodes, args.seed, deterministic=not args.stochastic)
+    rows = evaluate(runs, args.episodes, args.seed, deterministic=not args.stochastic, env_kwargs=env_kwargs)
     out = Path(args.out) if args.out else root / "plots"
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "evaluation.csv", "w", newline="") as f:

@@ -39,6 +39,11 @@ runs with N threads, since the thread count changes the order of float sums.
 
 Each run's `spec.json` records the algorithm, env, seed and overrides; launching a different config into
 an existing run directory is refused (use another `--name`, or delete the directory).
+
+An override whose key starts with `env.` is not a config field but a keyword argument of the env, handed to
+the agent CLI's `--env-kwargs` (`split_env_overrides`): the dots nest, so `env.config.speed_reward_scale=30`
+builds the env with `config={"speed_reward_scale": 30}`. Swept with `--grid`, it names the run dir like any
+other override (`.../dqn/env.config.speed_reward_scale=30/seed0`); with `--set` it applies to every run.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ import itertools
 import json
 import multiprocessing
 import os
+import shlex
 import sys
 import threading
 import time
@@ -69,7 +75,8 @@ ALGOS = ("dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac")
 
 @dataclass
 class RunSpec:
-    """One run of the grid. `overrides` are config fields (the seed excluded) handed to the agent CLI."""
+    """One run of the grid. `overrides` are config fields (the seed excluded) handed to the agent CLI, and env
+    keyword arguments under keys that start with `env.` (`split_env_overrides`)."""
 
     experiment: str
     algo: str
@@ -116,6 +123,38 @@ def parse_value(text: str):
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+
+
+ENV_PREFIX = "env."
+
+
+def split_env_overrides(overrides: dict) -> tuple[dict, dict]:
+    """(config fields, env kwargs) of a run's overrides: each key `env.a.b` sets env_kwargs["a"]["b"].
+
+    {"gamma": 0.9, "env.config.speed_reward_scale": 30} -> ({"gamma": 0.9}, {"config": {"speed_reward_scale":
+    30}}). ValueError for an empty name (`env.`, `env.config..x`) and for two keys of which one lies inside
+    the other (`env.config` with `env.config.x`).
+    """
+    config, env_paths = {}, {}
+    for key, value in overrides.items():
+        if not key.startswith(ENV_PREFIX):
+            config[key] = value
+            continue
+        path = tuple(key[len(ENV_PREFIX):].split("."))
+        if not all(path):
+            raise ValueError(f"experiment: env override {key!r} has an empty name; write env.<kwarg>[.<key>]")
+        for other in env_paths:
+            if other[:len(path)] == path or path[:len(other)] == other:
+                raise ValueError(f"experiment: env overrides {key!r} and {ENV_PREFIX + '.'.join(other)!r} "
+                                 "set the same env argument")
+        env_paths[path] = value
+    env_kwargs: dict = {}
+    for path, value in env_paths.items():
+        node = env_kwargs
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = value
+    return config, env_kwargs
 
 
 def parse_assignment(text: str) -> tuple[str, str]:
@@ -205,6 +244,7 @@ def build_runs(groups: list[dict], experiment: str, results: str | os.PathLike) 
                             total_steps=int(group["total_steps"]),
                             checkpoint_every=int(group.get("checkpoint_every", 10_000)),
                             eval_episodes=int(group.get("eval_episodes", 10)), run_dir=str(run_dir))
+                        split_env_overrides(spec.overrides)  # refuse a malformed env.* key at launch
                         if str(run_dir) in runs and runs[str(run_dir)].identity() != spec.identity():
                             raise ValueError(f"experiment: two groups write {run_dir} with different configs")
                         runs[str(run_dir)] = spec
@@ -432,17 +472,20 @@ def run_one(spec: RunSpec) -> dict:
         if spec.deadline is not None and time.time() >= spec.deadline:  # not started: the launch's time is up
             return {"run_dir": spec.run_dir, "status": "stopped", "wall_s": 0.0}
         module = importlib.import_module(f"dsac.{spec.algo}")
-        write_json(run_dir / "overrides.json", {**spec.overrides, "seed": spec.seed})
+        config, env_kwargs = split_env_overrides(spec.overrides)
+        write_json(run_dir / "overrides.json", {**config, "seed": spec.seed})
         argv = ["--env", spec.env, "--total-steps", str(spec.total_steps), "--run-dir", str(run_dir),
                 "--checkpoint-every", str(spec.checkpoint_every), "--config", str(run_dir / "overrides.json"),
                 "--eval-episodes", str(spec.eval_episodes), "--threads", str(spec.threads), "--no-progress"]
+        if env_kwargs:
+            argv += ["--env-kwargs", json.dumps(env_kwargs)]
         if spec.deadline is not None:  # what is left of it, in the agent CLI's minutes
             argv += ["--time-limit", f"{max(0.0, spec.deadline - time.time()) / 60.0:.3f}"]
         # line-buffered: what the agent prints (e.g. "resuming ... from step N") is in run.log at once
         with open(run_dir / "run.log", "a", buffering=1) as log, contextlib.redirect_stdout(log), \
                 contextlib.redirect_stderr(log):
-            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {' '.join(argv)}",
-                  flush=True)
+            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} python -m dsac.{spec.algo} {shlex.join(argv)}",
+                  flush=True)  # shlex: the --env-kwargs JSON is quoted, so the line runs as it stands
             print(platform_summary(), flush=True)
             print(malloc, flush=True)
             try:

@@ -26,12 +26,19 @@ After every finished trial, the best configuration so far is written to
 `results/tune/<study>/best.json`: only config fields (tuples as JSON lists, without `seed`), which every
 agent CLI accepts: `python -m dsac.<algo> --env <env> --config best.json --seed 3`. Fixed fields
 (`--set`) are part of it, since the trials were trained with them.
+
+`--env-kwargs JSON` tunes on the env built with those `gymnasium.make` kwargs (the agents' `env_kwargs`,
+e.g. `'{"config": {"speed_reward_scale": 30}}'`). They change the task, so they are part of the study: the
+default study name gets a digest of them (`dqn-cruisecontrol-env1a2b3c4d`), the study records them
+(`user_attrs["env_kwargs"]`) and a worker with other ones is refused; `best_trial.json` holds them, and the
+agent CLI takes them as `--env-kwargs` next to `--config best.json`.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import importlib
 import inspect
 import json
@@ -269,7 +276,37 @@ def load_study(args):
 
 
 def study_name(args) -> str:
-    return args.study_name or f"{args.algo}-{args.env.replace('/', '_')}"
+    """--study-name, else <algo>-<env>, with -env<digest of the env kwargs> where there are any."""
+    if args.study_name:
+        return args.study_name
+    name = f"{args.algo}-{args.env.replace('/', '_')}"
+    env_kwargs = getattr(args, "env_kwargs", None)
+    if env_kwargs:
+        name += "-env" + hashlib.sha1(json.dumps(env_kwargs, sort_keys=True).encode()).hexdigest()[:8]
+    return name
+
+
+def parse_env_kwargs(text: str) -> dict:
+    """--env-kwargs: a JSON object; argparse.ArgumentTypeError otherwise."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"must be a JSON object, got {text!r} ({err})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object ({{...}}), got {text!r}")
+    return value
+
+
+def check_study_env_kwargs(study, env_kwargs: dict | None) -> None:
+    """Record the env kwargs in a new study; SystemExit if the study was made with other ones (a study from
+    before they were recorded counts as made without any)."""
+    wanted = env_kwargs or {}
+    if "env_kwargs" not in study.user_attrs and not study.trials:
+        study.set_user_attr("env_kwargs", wanted)
+    recorded = study.user_attrs.get("env_kwargs", {})
+    if recorded != wanted:
+        raise SystemExit(f"tune: study {study.study_name!r} tunes on env_kwargs {json.dumps(recorded)}, not "
+                         f"{json.dumps(wanted)}; pass those, or another --study-name")
 
 
 def jsonable(config: dict) -> dict:
@@ -305,7 +342,8 @@ def make_objective(args, fixed: dict):
 
     import envs
 
-    probe = envs.make(args.env)
+    env_kwargs = args.env_kwargs or {}
+    probe = envs.make(args.env, **env_kwargs)
     cls = agent_class(args.algo, probe)
     fields = config_fields(cls)
     space = SEARCH_SPACES[args.algo]
@@ -317,7 +355,7 @@ def make_objective(args, fixed: dict):
         space(s, probe)
         config = {**s.config, **fixed}
         trial.set_user_attr("config", jsonable(config))
-        agent = cls(args.env, **{"seed": args.seed, **config})
+        agent = cls(args.env, env_kwargs=env_kwargs, **{"seed": args.seed, **config})
         evaluations: list[float] = []
         next_eval = args.eval_every
 
@@ -357,7 +395,8 @@ def write_best(study, out_dir: Path) -> Path | None:
     tmp = out_dir / f"best.json.{os.getpid()}.tmp"
     tmp.write_text(json.dumps(config, indent=2) + "\n")
     os.replace(tmp, path)
-    meta = dict(study=study.study_name, trial=best.number, value=best.value, params=best.params)
+    meta = dict(study=study.study_name, trial=best.number, value=best.value, params=best.params,
+                env_kwargs=study.user_attrs.get("env_kwargs", {}))
     tmp = out_dir / f"best_trial.json.{os.getpid()}.tmp"
     tmp.write_text(json.dumps(meta, indent=2) + "\n")
     os.replace(tmp, out_dir / "best_trial.json")
@@ -386,6 +425,7 @@ def run_worker(args) -> None:
     if args.config:
         fixed = {**json.loads(Path(args.config).read_text()), **fixed}
     study = load_study(args)
+    check_study_env_kwargs(study, args.env_kwargs)
     out_dir = Path(args.out or Path("results") / "tune" / study_name(args))
     if args.n_trials > 0:
         timeout_s = None if args.deadline is None else max(0.0, args.deadline - time.time())
@@ -437,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 epilog="\n".join(__doc__.strip().splitlines()[2:]))
     p.add_argument("--algo", required=True, choices=sorted(SEARCH_SPACES))
     p.add_argument("--env", required=True, help="env alias or gymnasium id")
+    p.add_argument("--env-kwargs", type=parse_env_kwargs, default=None, metavar="JSON",
+                   help="gymnasium.make kwargs of the env (a JSON object; part of the study, see above)")
     p.add_argument("--n-trials", type=int, default=20,
                    help="trials this worker runs (0: only write best.json)")
     p.add_argument("--workers", type=int, default=1, help="worker processes started by this command")

@@ -118,6 +118,48 @@ def test_constructor_errors(name):
         cls("no-such-env", **tiny)
 
 
+# per test env: gymnasium.make kwargs that change the task, and how to read them off the built env
+ENV_KWARGS = {"cartpole": ({"sutton_barto_reward": True}, lambda env: env.unwrapped._sutton_barto_reward),
+              "pendulum": ({"g": 5.0}, lambda env: env.unwrapped.g)}
+DEFAULT_ENV_READING = {"cartpole": False, "pendulum": 10.0}
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_env_kwargs_build_the_env_the_eval_env_and_the_loaded_one(name, tmp_path):
+    env, _, _, _ = CASES[name]
+    kwargs, reading = ENV_KWARGS[env]
+    agent = make(name, env_kwargs=kwargs)
+    assert agent.env_kwargs == kwargs and reading(agent.env) == kwargs[next(iter(kwargs))]
+    agent.learn(100)
+    agent.evaluate(1)
+    assert reading(agent._eval_env) == reading(agent.env)  # evaluated on the task it learns
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    cls = getattr(dsac, name)
+    loaded = cls.load(path)
+    assert loaded.env_kwargs == kwargs and reading(loaded.env) == reading(agent.env)
+    assert_states_equal(agent.state_dict(), loaded.state_dict(), skip=("elapsed", "in_episode"))
+    for default in (cls.load(path, env_kwargs={}), cls.load(path, env=env)):  # the env's own defaults
+        assert default.env_kwargs == {} and reading(default.env) == DEFAULT_ENV_READING[env]
+    assert reading(make(name).env) == DEFAULT_ENV_READING[env]
+
+
+@pytest.mark.parametrize("name", AGENTS)
+def test_env_kwargs_errors_name_the_agent(name):
+    cls = getattr(dsac, name)
+    env, tiny, _, _ = CASES[name]
+    with pytest.raises(TypeError, match=rf"^{name}: env_kwargs must be a dict, got list"):
+        cls(env, env_kwargs=[1], **tiny)
+    with pytest.raises(TypeError, match=rf"^{name}: env_kwargs must be JSON data.*use lists for tuples"):
+        cls(env, env_kwargs={"x": (1, 2)}, **tiny)  # a checkpoint would give it back as a list
+    with pytest.raises(TypeError, match=rf"^{name}: env_kwargs must be JSON data"):
+        cls(env, env_kwargs={"x": float("nan")}, **tiny)
+    with pytest.raises(TypeError, match=rf"^{name}: env {env!r} refused env_kwargs {{'no_such_kwarg': 1}}"):
+        cls(env, env_kwargs={"no_such_kwarg": 1}, **tiny)
+    with pytest.raises(TypeError, match=rf"^{name}: env_kwargs apply to an env given by name"):
+        cls(gym.make(dsac_env_id(env)), env_kwargs=ENV_KWARGS[env][0], **tiny)
+
+
 @pytest.mark.parametrize("name", AGENTS)
 def test_layer_widths_given_as_a_number_are_refused(name):
     """`critic_hidden_sizes=512` (an easy slip on the CLI or in a grid) is refused with the field's name,
@@ -332,6 +374,59 @@ def test_cli_eval_episodes_zero_skips_the_evaluation_and_negative_is_refused(tmp
     assert "no final evaluation" in out.stdout and "nan" not in out.stdout + out.stderr
     out = subprocess.run([*base, "--eval-episodes", "-1"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and "--eval-episodes must be >= 0" in out.stderr
+
+
+def test_cli_env_kwargs_build_the_run_and_a_resume_with_others_is_refused(tmp_path, capsys):
+    # cli_main is one function copied into every agent file (test_copies), so DQN stands for all
+    import dsac.dqn
+
+    env, tiny, _, _ = CASES["DQN"]
+    flags = [x for k, v in tiny.items() for x in ("--" + k.replace("_", "-"), str(v))
+             if not isinstance(v, tuple)]
+    run_dir = tmp_path / "run"
+
+    def argv(steps, *extra):
+        return ["--env", env, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "1",
+                "--total-steps", str(steps), *flags, *extra]
+
+    dsac.dqn.main(argv(150, "--env-kwargs", '{"sutton_barto_reward": true}'))
+    assert json.loads((run_dir / "config.json").read_text())["env_kwargs"] == {"sutton_barto_reward": True}
+    with open(run_dir / "episodes.csv") as f:  # the Sutton-Barto reward: 0 per step, -1 at the fall
+        assert {float(r["return"]) for r in csv.DictReader(f)} <= {0.0, -1.0}
+    for other in ('{"sutton_barto_reward": false}', "{}"):  # another task is never resumed into this run
+        with pytest.raises(SystemExit) as refused:
+            dsac.dqn.main(argv(300, "--env-kwargs", other))
+        assert refused.value.code == 2
+        assert "differ from the env_kwargs of the run" in capsys.readouterr().err
+    dsac.dqn.main(argv(300))  # without --env-kwargs: the run's own
+    assert "resuming" in capsys.readouterr().out
+    agent = dsac.DQN.load(run_dir / "checkpoint.pt")
+    assert agent.num_timesteps == 300 and agent.env_kwargs == {"sutton_barto_reward": True}
+    for bad, message in (("{sutton", "--env-kwargs must be a JSON object, got"),
+                         ("[1]", "JSON object ({...})")):
+        with pytest.raises(SystemExit) as refused:
+            dsac.dqn.main(argv(10, "--env-kwargs", bad, "--fresh"))
+        assert refused.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module,env,kind", [("dsac.qrsac", "pendulum", "QRSAC"),
+                                             ("dsac.iqnsac", "cartpole", "DiscreteIQNSAC")])
+def test_cli_of_a_two_class_module_builds_its_env_with_the_env_kwargs(module, env, kind, tmp_path):
+    """dsac.qrsac / dsac.iqnsac pick the class from the action space of the env built with --env-kwargs."""
+    name = kind
+    _, tiny, _, _ = CASES[name]
+    flags = []
+    for key, value in tiny.items():
+        flags.append("--" + key.replace("_", "-"))
+        flags += [str(v) for v in value] if isinstance(value, tuple) else [str(value)]
+    kwargs, reading = ENV_KWARGS[env]
+    out = subprocess.run([sys.executable, "-m", module, "--env", env, "--run-dir", str(tmp_path), "--threads",
+                          "1", "--no-progress", "--eval-episodes", "1", "--total-steps", "100",
+                          "--env-kwargs", json.dumps(kwargs), *flags],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    agent = getattr(dsac, name).load(tmp_path / "checkpoint.pt")
+    assert agent.env_kwargs == kwargs and reading(agent.env) == kwargs[next(iter(kwargs))]
 
 
 def test_cli_time_limit_stops_at_an_episode_end_and_the_resumed_run_is_the_uninterrupted_one(

@@ -358,6 +358,36 @@ def test_cruise_target_process():
     assert len(targets) > 10 and all(5.0 <= t <= 25.0 for t in targets)
 
 
+@pytest.mark.parametrize("alias", DRIVING)
+def test_unknown_config_keys_are_refused(alias):
+    """highway-env stores any key it is given; a misspelt one would train on the default task unnoticed."""
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['speed_reward_scael'\]; valid keys: "):
+        make(alias, config={"speed_reward_scael": 30.0})
+    env = make(alias)
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['dration'\]"):
+        env.reset(options={"config": {"dration": 5}})
+    env.reset(options={"config": {"duration": 5}})  # a known key is taken
+    assert env.unwrapped.config["duration"] == 5
+
+
+def test_speed_reward_scale_and_overspeed_weight_shape_the_cruise_reward():
+    """The config keys docs/results.md section 3 retrains with: reward 1 - |v - target| / scale below the
+    target and 1 - w (v - target) / scale above it (0 at scale / w over)."""
+    env = make("cruisecontrol", config={"speed_reward_scale": 30.0, "overspeed_weight": 3.75})
+    env.reset(seed=0)
+    cruise = env.unwrapped
+    target = cruise._target
+    _, reward, *_ = env.step(3)  # coast from rest: the car stays (almost) at 0 m/s
+    assert reward == pytest.approx(1.0 - (target - cruise._v) / 30.0)
+    default = make("cruisecontrol")
+    default.reset(seed=0)
+    _, reward, *_ = default.step(3)
+    assert reward == max(0.0, 1.0 - (default.unwrapped._target - default.unwrapped._v) / 10.0)
+    from envs.driving import speed_reward
+
+    assert speed_reward(12.0, 10.0, 30.0, 3.75) == pytest.approx(speed_reward(12.0, 10.0, 10.0, 1.25))
+
+
 def test_combined_lead_car_and_gap_reward():
     env = make("combined", config={"lead_spawn_probability": 1.0, "lead_gap_range": [40.0, 40.0]})
     ctrl = make_controller("combined")

@@ -54,6 +54,32 @@ def test_evaluate_replays_the_checkpoints_greedy_policy_and_reports_where_it_end
         evaluate.main([str(root), "--episodes", "0"])
 
 
+def test_evaluate_plays_on_the_runs_own_env_kwargs_unless_told_otherwise(tmp_path):
+    """A run trained on a changed reward is scored on it by default, and on the env's defaults with
+    --env-kwargs '{}' (docs/results.md section 3 scores its zero-band runs so)."""
+    root = tmp_path / "exp"
+    run_dir = root / "cruisecontrol" / "dqn" / "env.config.speed_reward_scale=30" / "seed0"
+    wide = {"config": {"speed_reward_scale": 30.0, "duration": 100}}  # short episodes: some end in 300 steps
+    DQN("cruisecontrol", env_kwargs=wide, buffer_size=500, learning_starts=100, batch_size=16,
+        hidden_sizes=(16,), exploration_steps=200).learn(300, run_dir=run_dir)
+    spec = {"env": "cruisecontrol", "algo": "dqn", "tag": "env.config.speed_reward_scale=30", "seed": 0,
+            "total_steps": 300}
+    (run_dir / "spec.json").write_text(json.dumps(spec))
+    (run_dir / "done.json").write_text(json.dumps({"total_steps": 300}))
+    returns = {}
+    for name, extra in (("own", []), ("default", ["--env-kwargs", "{}"])):
+        assert evaluate.main([str(root), "--episodes", "1", "--out", str(tmp_path / name), *extra]) == 0
+        returns[name] = float(next(csv.DictReader(open(tmp_path / name / "evaluation.csv")))["return"])
+    for name, kwargs in (("own", None), ("default", {})):
+        agent = DQN.load(run_dir / "checkpoint.pt", env_kwargs=kwargs)
+        assert agent.env.unwrapped.config["speed_reward_scale"] == (30.0 if kwargs is None else 10.0)
+        assert returns[name] == pytest.approx(evaluate.rollout(agent, agent.env, 10_000, True)["return"])
+    assert returns["own"] != returns["default"]
+    for bad in ("{config", "[]"):
+        with pytest.raises(SystemExit, match="--env-kwargs must be a JSON object"):
+            evaluate.main([str(root), "--env-kwargs", bad])
+
+
 class Scripted:
     """A stand-in agent: brake (level -1) for `wait` steps, then full throttle (+1)."""
 

@@ -10,6 +10,7 @@ import csv
 import fcntl
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -121,6 +122,49 @@ def test_a_different_config_in_an_existing_run_dir_is_refused(tmp_path):
                                                  "e", tmp_path))
     with pytest.raises(SystemExit, match="hold other configs"):
         experiment.check_specs(experiment.build_runs([{**spec, "overrides": {"gamma": 0.5}}], "e", tmp_path))
+
+
+def test_env_overrides_nest_into_env_kwargs_and_malformed_ones_are_refused(tmp_path):
+    assert experiment.split_env_overrides({"gamma": 0.9, "env.config.speed_reward_scale": 30,
+                                           "env.config.overspeed_weight": 3.75, "env.render_mode": None}) == (
+        {"gamma": 0.9}, {"config": {"speed_reward_scale": 30, "overspeed_weight": 3.75}, "render_mode": None})
+    assert experiment.split_env_overrides({"gamma": 0.9}) == ({"gamma": 0.9}, {})
+    for bad, message in (({"env.": 1}, "empty name"), ({"env.config..x": 1}, "empty name"),
+                         ({"env.config": {"x": 1}, "env.config.x": 2}, "set the same env argument"),
+                         ({"env.config.x": 2, "env.config": {}}, "set the same env argument")):
+        with pytest.raises(ValueError, match=message):
+            experiment.split_env_overrides(bad)
+    # a grid over an env kwarg names the run dir; a malformed key is refused when the grid is built
+    group = {"algos": ["dqn"], "envs": ["cruisecontrol"], "total_steps": 10,
+             "grid": {"env.config.speed_reward_scale": [20, 30]}}
+    dirs = [Path(r.run_dir).relative_to(tmp_path) for r in experiment.build_runs([group], "e", tmp_path)]
+    assert dirs == [Path("e/cruisecontrol/dqn/env.config.speed_reward_scale=20/seed0"),
+                    Path("e/cruisecontrol/dqn/env.config.speed_reward_scale=30/seed0")]
+    with pytest.raises(ValueError, match="empty name"):
+        experiment.build_runs([{**group, "overrides": {"env..x": 1}}], "e", tmp_path)
+
+
+def test_env_overrides_reach_the_agent_cli_as_env_kwargs(tmp_path):
+    """An env.* override builds the run's env (config.json and the checkpoint keep it), stays out of
+    overrides.json (the agent's config fields), and run.log's launch line runs as it stands in a shell."""
+    cmd = [sys.executable, str(SCRIPT), "--name", "ek", "--results", str(tmp_path), "--algos", "dqn",
+           "--envs", "cartpole", "--total-steps", "300", "--checkpoint-every", "100", "--eval-episodes", "1",
+           "--no-progress", "--workers", "1", *TINY, "--grid", "env.sutton_barto_reward=true"]
+    proc = subprocess.run(cmd, timeout=300, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    run_dir = tmp_path / "ek" / "cartpole" / "dqn" / "env.sutton_barto_reward=True" / "seed0"
+    assert json.loads((run_dir / "config.json").read_text())["env_kwargs"] == {"sutton_barto_reward": True}
+    assert "env.sutton_barto_reward" not in json.loads((run_dir / "overrides.json").read_text())
+    import dsac
+
+    agent = dsac.DQN.load(run_dir / "checkpoint.pt", load_buffer=False)
+    assert agent.env_kwargs == {"sutton_barto_reward": True} and agent.env.unwrapped._sutton_barto_reward
+    # the Sutton-Barto reward is 0 per step and -1 at the failure: every episode returns 0 or -1
+    with open(run_dir / "episodes.csv") as f:
+        assert {float(r["return"]) for r in csv.DictReader(f)} <= {0.0, -1.0}
+    launch = launch_lines(run_dir)[0].split(" ", 3)[3]  # after "--- <date> <time>"
+    argv = shlex.split(launch)
+    assert argv[argv.index("--env-kwargs") + 1] == '{"sutton_barto_reward": true}'
 
 
 def command(results: Path, name: str, *extra: str) -> list[str]:
@@ -481,7 +525,7 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
 
     data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
     runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
-    assert len(runs) == 5 * (6 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3)
+    assert len(runs) == 5 * (6 + 1 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3)
     driving = set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
     cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac",
                                  "--envs", "cruisecontrol", *common]), "driving", tmp_path)
@@ -494,8 +538,13 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
                                       "--grid", "target_update_interval=500", *common]), "driving", tmp_path)
     cruise_al = _specs(_cli_groups(["--algos", "dqn", "--envs", "cruisecontrol",
                                     "--grid", "advantage_learning=0.9", *common]), "driving", tmp_path)
-    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == 5
-    assert set(cruise) | set(dqn_c500) | set(deep_state) | set(cruise_c500) | set(cruise_al) <= driving
+    cruise_band = _specs(_cli_groups(["--algos", "dqn", "--envs", "cruisecontrol",
+                                      "--grid", "env.config.speed_reward_scale=30",
+                                      "--grid", "env.config.overspeed_weight=3.75", *common]),
+                         "driving", tmp_path)
+    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == len(cruise_band) == 5
+    assert set(cruise) | set(dqn_c500) | set(deep_state) | set(cruise_c500) | set(cruise_al) \
+        | set(cruise_band) <= driving
     import dsac.iqnsac
     import dsac.qrsac
 
@@ -531,7 +580,9 @@ def test_tracked_results_are_finished_runs_of_the_experiment_files():
         assert done["total_steps"] >= spec.total_steps, name
         config = json.loads((run_dir / "config.json").read_text())
         assert config["seed"] == spec.seed and config["env"] == spec.env, name
-        assert all(config[key] == value for key, value in spec.overrides.items()), name
+        fields, env_kwargs = experiment.split_env_overrides(spec.overrides)
+        assert all(config[key] == value for key, value in fields.items()), name
+        assert config.get("env_kwargs", {}) == env_kwargs, name  # absent in runs from before env_kwargs
         with open(run_dir / "episodes.csv") as f:
             rows = [(int(r["step"]), int(r["length"])) for r in csv.DictReader(f)]
         ends = [0] + [step for step, _ in rows]

@@ -99,6 +99,44 @@ def test_pruning_on_intermediate_evaluations(tmp_path, monkeypatch):
     assert best["hidden_sizes"] == [16, 16] and best["buffer_size"] == 400
 
 
+def test_env_kwargs_build_every_trial_and_belong_to_the_study(tmp_path, monkeypatch):
+    """--env-kwargs reach the trained and the evaluated env, name the default study and are recorded in it;
+    a worker with other env kwargs is refused, and best_trial.json names them for the agent CLI."""
+    storage = f"sqlite:///{tmp_path / 'e.db'}"
+    kwargs = {"sutton_barto_reward": True}
+    argv = command(storage, tmp_path / "out", 1, "--env-kwargs", json.dumps(kwargs))[2:]
+    args = tune.build_parser().parse_args(argv)
+    assert args.env_kwargs == kwargs
+    name = tune.study_name(args)
+    assert name.startswith("dqn-cartpole-env") and name != tune.study_name(
+        tune.build_parser().parse_args(command(storage, tmp_path / "out", 1)[2:]))
+    from dsac.dqn import DQN
+
+    seen = []
+    evaluate = DQN.evaluate
+
+    def spy(self, *a, **k):
+        seen.append((self.env_kwargs, self.env.unwrapped._sutton_barto_reward))
+        returns = evaluate(self, *a, **k)
+        seen.append(self._eval_env.unwrapped._sutton_barto_reward)
+        return returns
+
+    monkeypatch.setattr(DQN, "evaluate", spy)
+    tune.run_worker(args)
+    assert seen[:2] == [(kwargs, True), True]
+    study = optuna.load_study(study_name=name, storage=storage)
+    assert study.user_attrs["env_kwargs"] == kwargs and len(study.trials) == 1
+    # the Sutton-Barto reward pays 0 per step and -1 at the fall: no evaluation is positive
+    assert study.best_value <= 0
+    assert json.loads((tmp_path / "out" / "best_trial.json").read_text())["env_kwargs"] == kwargs
+    other = tune.build_parser().parse_args([*argv, "--study-name", name, "--env-kwargs", "{}"])
+    with pytest.raises(SystemExit, match="tunes on env_kwargs"):
+        tune.run_worker(other)
+    proc = subprocess.run(command(storage, tmp_path / "out", 1, "--env-kwargs", "[1]"), cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--env-kwargs: must be a JSON object ({...})" in proc.stderr
+
+
 def test_timeout_starts_no_trial_after_it(tmp_path):
     storage = f"sqlite:///{tmp_path / 't.db'}"
     started = time.time()
