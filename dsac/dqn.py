@@ -83,7 +83,7 @@ class DQNConfig:
     buffer_size: int = 10_000
     """Replay buffer capacity (thesis `buffer_size`)."""
     learning_starts: int = 257
-    """Env steps collected before the first gradient step (thesis `learning_starts`)."""
+    """Env steps collected before the first gradient step (thesis `learning_starts`; and >= batch_size)."""
     batch_size: int = 256
     """Minibatch size n (thesis `sampling_size`)."""
     gamma: float = 0.99
@@ -800,7 +800,8 @@ class DQN:
                 if self._use_target_cache:
                     self._target_values[slot] = self._q_one(self._obs, self.target_net).max()
                 t = self.num_timesteps
-                if t >= cfg.learning_starts and t % cfg.train_freq == 0:
+                ready = t >= cfg.learning_starts and len(self.buffer) >= cfg.batch_size  # needs a batch
+                if ready and t % cfg.train_freq == 0:
                     for _ in range(cfg.gradient_steps):
                         loss, q_mean = self._train_step()
                         losses.append(loss)

@@ -78,7 +78,7 @@ class QRDQNConfig:
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
-    """Env steps collected before the first gradient step (thesis `learning_starts`)."""
+    """Env steps collected before the first gradient step (thesis `learning_starts`; and >= batch_size)."""
     batch_size: int = 256
     """Minibatch size n (SB3 `batch_size`, thesis `sampling_size`)."""
     gamma: float = 0.99
@@ -774,7 +774,8 @@ class QRDQN:
                 self._episode_length += 1
                 self._obs = np.asarray(next_obs, dtype=np.float32)
                 t = self.num_timesteps
-                if t >= cfg.learning_starts and t % cfg.train_freq == 0:
+                ready = t >= cfg.learning_starts and len(self.buffer) >= cfg.batch_size  # needs a batch
+                if ready and t % cfg.train_freq == 0:
                     for _ in range(cfg.gradient_steps):
                         loss, q_mean = self._train_step()
                         losses.append(loss)

@@ -200,6 +200,17 @@ def test_learn_updates_and_predict(name):
 
 
 @pytest.mark.parametrize("name", AGENTS)
+def test_updates_wait_for_a_batch_when_learning_starts_is_below_batch_size(name):
+    """learning_starts=0 (as SB3 allows) with batch_size 32: the first gradient step comes once the buffer
+    holds 32 transitions, not at step 1 with a sampling error."""
+    agent = make(name, learning_starts=0, batch_size=32)
+    agent.learn(100)
+    cfg = agent.config
+    steps = [t for t in range(1, 101) if t >= 32 and t % cfg.train_freq == 0]
+    assert agent.n_updates == len(steps) * cfg.gradient_steps > 0
+
+
+@pytest.mark.parametrize("name", AGENTS)
 def test_learn_and_load_errors_open_with_the_agent_and_method(name, tmp_path):
     """The message starts with '<Agent>.<method>:' exactly: `match=name` alone let 'DiscreteDiscreteSAC.load'
     through, since that contains 'DiscreteSAC'."""
