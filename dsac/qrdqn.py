@@ -78,7 +78,7 @@ class QRDQNConfig:
     buffer_size: int = 10_000
     """Replay buffer capacity (SB3 `buffer_size`, thesis `buffer_size`)."""
     learning_starts: int = 257
-    """Env steps collected before the first gradient step (thesis `learning_starts`; and >= batch_size)."""
+    """Env steps before the first gradient step (thesis `learning_starts`); updates also wait for a batch."""
     batch_size: int = 256
     """Minibatch size n (SB3 `batch_size`, thesis `sampling_size`)."""
     gamma: float = 0.99
