@@ -62,8 +62,9 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # mkl_intel_path, wherever this file is imported
-    sys.path.append(str(Path(__file__).resolve().parent))
+SCRIPTS_DIR = str(Path(__file__).resolve().parent)
+if SCRIPTS_DIR not in sys.path:  # mkl_intel_path, wherever this file is imported
+    sys.path.append(SCRIPTS_DIR)
 
 ALGOS = ("dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac")
 
@@ -351,6 +352,16 @@ def last_step(run_dir: str | os.PathLike) -> int:
     return best
 
 
+def _mkl_intel_path():
+    """scripts/mkl_intel_path.py, imported. A submitit job runs this file's functions pickled by value (the
+    launcher runs as __main__), without the sys.path entry that importing the file adds, so add it here."""
+    if SCRIPTS_DIR not in sys.path:
+        sys.path.append(SCRIPTS_DIR)
+    import mkl_intel_path
+
+    return mkl_intel_path
+
+
 def platform_summary() -> str:
     """One line of what, besides the code, the config and the seed, decides a run's last bits: the Python,
     torch and numpy versions, torch's CPU kernel level and the code path of its MKL (Intel's, or the
@@ -362,8 +373,9 @@ def platform_summary() -> str:
 
     import numpy as np
     import torch
-    from mkl_intel_path import mkl_code_path
     from threadpoolctl import threadpool_info
+
+    mkl_code_path = _mkl_intel_path().mkl_code_path
 
     # numpy's BLAS only: scipy's wheel bundles an OpenBLAS of its own, listed too once scipy is imported
     libs = [lib for lib in threadpool_info() if lib.get("user_api") == "blas"]
@@ -456,9 +468,7 @@ def run_one(spec: RunSpec) -> dict:
     import importlib
 
     if spec.mkl_intel_path:  # before torch is imported (by _set_threads)
-        from mkl_intel_path import load
-
-        load()
+        _mkl_intel_path().load()
     _set_threads(spec.threads)
     malloc = reuse_freed_memory() if spec.reuse_memory else MALLOC_DEFAULTS
     run_dir = Path(spec.run_dir)

@@ -484,9 +484,10 @@ def test_failed_run_is_reported_and_the_others_finish(tmp_path):
     assert (tmp_path / "bad" / "cartpole" / "dqn" / "seed0" / "done.json").exists()
 
 
-@pytest.mark.slow
 def test_submitit_local_launcher(tmp_path):
-    """--launcher submitit through submitit's local executor (no Slurm here): same futures, same run dirs."""
+    """--launcher submitit through submitit's local executor (no Slurm here): same futures, same run dirs.
+    In the default run (26 s beside two busy cores): while it was slow-marked, a job that could not import
+    scripts/mkl_intel_path.py (the launcher's functions travel pickled by value) went unnoticed."""
     pytest.importorskip("submitit")
     cmd = command(tmp_path, "sub", "--launcher", "submitit", "--submitit-cluster", "local", "--poll-s", "1")
     cmd[cmd.index("--seeds") + 1] = "1"
