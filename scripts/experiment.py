@@ -174,21 +174,38 @@ def parse_grid_values(text: str) -> list:
 
 
 def parse_seeds(value) -> list[int]:
-    """5 -> [0..4]; '3-6' -> [3, 4, 5, 6]; '1,4,9' or [1, 4, 9] -> those."""
-    if isinstance(value, int):
-        return list(range(value))
+    """5 -> [0..4]; '3-6' -> [3, 4, 5, 6]; '1,4,9' or [1, 4, 9] -> those. ValueError for what would
+    launch nothing or twice (0 seeds, an empty or reversed range, a repeated seed), a negative seed
+    and anything that is not integers: `--seeds 0` used to launch no run and report success."""
+    if isinstance(value, bool):
+        raise ValueError(f"experiment: seeds must be integers, got {value!r}")
+    if isinstance(value, int) or (isinstance(value, str) and value.strip().isdigit()):
+        count = int(value)
+        if count < 1:
+            raise ValueError(f"experiment: seeds {value!r} is a count of runs < 1; for seed 0 alone write "
+                             "'0-0' (or `seeds = [0]` in a file)")
+        return list(range(count))
     if isinstance(value, (list, tuple)):
-        return [int(v) for v in value]
-    text = str(value).strip()
-    if text.isdigit():
-        return list(range(int(text)))
+        parts = list(value)
+    else:
+        parts = str(value).split(",")
     seeds: list[int] = []
-    for part in text.split(","):
-        if "-" in part:
-            lo, hi = part.split("-")
-            seeds.extend(range(int(lo), int(hi) + 1))
-        else:
-            seeds.append(int(part))
+    for part in parts:
+        if isinstance(part, bool) or not isinstance(part, (int, str)):
+            raise ValueError(f"experiment: seeds must be integers, got {part!r} in {value!r}")
+        text = str(part).strip()
+        lo, dash, hi = text.partition("-")
+        if not (lo.isdigit() and (hi.isdigit() if dash else True)):
+            raise ValueError(f"experiment: cannot read seeds {value!r}: {text!r} is not a seed (>= 0) or "
+                             "a range 'a-b'")
+        if dash and int(hi) < int(lo):
+            raise ValueError(f"experiment: seed range {text!r} in {value!r} is empty (write 'low-high')")
+        seeds.extend(range(int(lo), int(hi) + 1) if dash else [int(lo)])
+    if not seeds:
+        raise ValueError(f"experiment: seeds {value!r} names no seed")
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise ValueError(f"experiment: seeds {value!r} name seed(s) {repeated} twice")
     return seeds
 
 

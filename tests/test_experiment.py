@@ -32,12 +32,32 @@ TINY = ["--set", "buffer_size=400", "--set", "learning_starts=64", "--set", "bat
 STEPS = 2500
 
 
+@pytest.mark.parametrize("seeds, problem", [
+    (0, "count of runs < 1"), ("0", "count of runs < 1"), ("4-2", "is empty"),
+    ("1,1", r"seed\(s\) \[1\] twice"),
+    ("1,0-2", "twice"), ("a", "is not a seed"), ("-1", "is not a seed"), ("1,,2", "is not a seed"),
+    ([1.5], "must be integers"), (True, "must be integers"), ([], "names no seed")])
+def test_parse_seeds_refuses_what_launches_nothing_or_twice(seeds, problem):
+    """`--seeds 0` launched no run and reported success; a repeated seed would run one dir twice at once."""
+    with pytest.raises(ValueError, match=problem):
+        experiment.parse_seeds(seeds)
+
+
+def test_cli_refuses_zero_seeds(tmp_path):
+    cmd = [sys.executable, str(ROOT / "scripts" / "experiment.py"), "--name", "x", "--algos", "dqn",
+           "--envs", "cartpole", "--seeds", "0", "--total-steps", "10", "--results", str(tmp_path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode != 0 and "for seed 0 alone write '0-0'" in proc.stderr, proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_parsing():
     assert experiment.parse_seeds(3) == [0, 1, 2]
     assert experiment.parse_seeds("3") == [0, 1, 2]
     assert experiment.parse_seeds("2-4") == [2, 3, 4]
     assert experiment.parse_seeds("1,5,7-8") == [1, 5, 7, 8]
     assert experiment.parse_seeds([4, 9]) == [4, 9]
+    assert experiment.parse_seeds("0-0") == [0] and experiment.parse_seeds([0]) == [0]
     assert experiment.parse_grid_values("1,20,50") == [1, 20, 50]
     assert experiment.parse_grid_values("[[64,64],[256]]") == [[64, 64], [256]]
     assert experiment.parse_grid_values("mean,min_mean") == ["mean", "min_mean"]
