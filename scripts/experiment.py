@@ -62,9 +62,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-SCRIPTS_DIR = str(Path(__file__).resolve().parent)
-if SCRIPTS_DIR not in sys.path:  # mkl_intel_path, wherever this file is imported
-    sys.path.append(SCRIPTS_DIR)
+SCRIPTS_DIR = str(Path(__file__).resolve().parent)  # where `_mkl_intel_path` finds scripts/mkl_intel_path.py
 
 ALGOS = ("dqn", "qrdqn", "iqn", "sac", "discrete_sac", "qrsac", "iqnsac")
 
@@ -370,8 +368,9 @@ def last_step(run_dir: str | os.PathLike) -> int:
 
 
 def _mkl_intel_path():
-    """scripts/mkl_intel_path.py, imported. A submitit job runs this file's functions pickled by value (the
-    launcher runs as __main__), without the sys.path entry that importing the file adds, so add it here."""
+    """scripts/mkl_intel_path.py, imported: the one place this file imports it. A submitit job runs this
+    file's functions pickled by value (the launcher runs as __main__), with no sys.path entry for scripts/,
+    so the import adds it itself."""
     if SCRIPTS_DIR not in sys.path:
         sys.path.append(SCRIPTS_DIR)
     import mkl_intel_path
