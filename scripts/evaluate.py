@@ -18,6 +18,13 @@ Each run plays on the env it was trained on, built with the run's own env kwargs
 agent CLI); `--env-kwargs JSON` builds it with those instead, e.g. `--env-kwargs '{}'` for the env's defaults,
 so a policy trained on a changed reward can be scored on the standard one.
 
+`--record-steps` also writes `<out>/steps.csv`, one row per step of every episode: the observation the
+policy saw (`obs.<name>` columns, the env's `OBS_NAMES`), the action it took (`action` for a discrete
+space, `action.<i>` for a continuous one), the reward and the distance; and prints how often each run
+chose each discrete action (or the mean and spread of each continuous action component) and its longest
+run of one discrete action (docs/results.md section 4: greedy IQN policies on lanekeeping-relative that
+weave across the lane and seldom or never hold their steer, action 4, steering increment 0).
+
 Writes `<out>/evaluation.csv` (one row per episode) and prints a markdown table per variant: mean return,
 mean length, the end causes with their counts and the median distance where terminated episodes ended.
 Checkpoints are not tracked in git (results/ keeps only CSV and JSON), so this runs where the runs were
@@ -33,6 +40,9 @@ import statistics
 import sys
 from collections import Counter
 from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -71,14 +81,48 @@ def brake_line_stats(infos: list[dict]) -> dict:
     return {"standstill": longest, "line_speed": line_speed}
 
 
-def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
+class StepRecorder(gym.Wrapper):
+    """Keeps, for every step, the observation the policy acted on, its action, the reward and the info's
+    distance (`steps`, cleared on reset); the env itself is unchanged."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.steps: list[dict] = []
+        self._obs = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.steps, self._obs = [], obs
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        names = getattr(self.env.unwrapped, "OBS_NAMES", ()) or ()
+        seen = np.asarray(self._obs, dtype=np.float64).ravel()  # (obs_dim,)
+        row = {f"obs.{names[i] if i < len(names) else i}": float(x) for i, x in enumerate(seen)}
+        if isinstance(self.env.action_space, gym.spaces.Discrete):
+            row["action"] = int(np.asarray(action).item())
+        else:
+            row.update({f"action.{i}": float(a) for i, a in enumerate(np.asarray(action).ravel())})
+        distance = info.get("distance")
+        row.update(reward=float(reward), distance="" if distance is None else float(distance))
+        self.steps.append(row)
+        self._obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+def rollout(agent, env, env_seed: int, deterministic: bool, steps: list[dict] | None = None) -> dict:
     """One episode (`envs.controllers.run_episode`): return, length, terminated, the last info's cause
-    and distance (if any), and the standstill and speed at the brake line (`brake_line_stats`)."""
+    and distance (if any), and the standstill and speed at the brake line (`brake_line_stats`). With a
+    `steps` list, appends to it one row per step (`StepRecorder`; `step` counts from 0)."""
     from envs.controllers import run_episode
 
     infos = []
-    out = run_episode(env, lambda obs: agent.predict(obs, deterministic=deterministic), seed=env_seed,
-                      on_step=infos.append)
+    recorder = StepRecorder(env) if steps is not None else None
+    out = run_episode(recorder or env, lambda obs: agent.predict(obs, deterministic=deterministic),
+                      seed=env_seed, on_step=infos.append)
+    if recorder is not None:
+        steps.extend({"step": t, **row} for t, row in enumerate(recorder.steps))
     info = out["info"]
     cause = info.get("cause") or ("truncated" if out["truncated"] and not out["terminated"] else "")
     distance = info.get("distance")
@@ -88,8 +132,9 @@ def rollout(agent, env, env_seed: int, deterministic: bool) -> dict:
 
 
 def evaluate(runs: list[plot.Run], episodes: int, seed: int, deterministic: bool,
-             env_kwargs: dict | None = None) -> list[dict]:
-    """Rows of `episodes` episodes per run; `env_kwargs` (None: each run's own) build the envs."""
+             env_kwargs: dict | None = None, steps: list[dict] | None = None) -> list[dict]:
+    """Rows of `episodes` episodes per run; `env_kwargs` (None: each run's own) build the envs. With a
+    `steps` list, appends to it the rows of every step (`rollout`), keyed like the episode rows."""
     import dsac
 
     rows = []
@@ -100,10 +145,13 @@ def evaluate(runs: list[plot.Run], episodes: int, seed: int, deterministic: bool
             agent = agent_cls.load(run.run_dir / "checkpoint.pt", env=agent.env_name, load_buffer=False,
                                    env_kwargs=env_kwargs)
         for episode in range(episodes):
-            result = rollout(agent, agent.env, seed + episode, deterministic)
-            rows.append({"env": run.env, "algo": run.algo, "tag": run.tag, "seed": run.seed,
-                         "episode": episode, "env_seed": seed + episode, **result,
-                         "run_dir": str(run.run_dir)})
+            key = {"env": run.env, "algo": run.algo, "tag": run.tag, "seed": run.seed, "episode": episode,
+                   "env_seed": seed + episode}
+            episode_steps = [] if steps is not None else None
+            result = rollout(agent, agent.env, seed + episode, deterministic, episode_steps)
+            rows.append({**key, **result, "run_dir": str(run.run_dir)})
+            if steps is not None:
+                steps.extend({**key, **row} for row in episode_steps)
         print(f"evaluate: {run.run_dir}: mean return "
               f"{statistics.fmean(r['return'] for r in rows[-episodes:]):.1f}", file=sys.stderr)
     return rows
@@ -132,6 +180,50 @@ def summary(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def longest_repeat(actions: list) -> int:
+    """The longest run of one action in a row (0 for none)."""
+    longest = current = 0
+    for i, action in enumerate(actions):
+        current = current + 1 if i and action == actions[i - 1] else 1
+        longest = max(longest, current)
+    return longest
+
+
+def action_summary(steps: list[dict], n_actions: dict[str, int] | None = None) -> str:
+    """Markdown, one table per env: per run (algo, tag, seed) the number of steps and, for a discrete
+    action space, the share [%] of steps on each action and the longest run of one action within an
+    episode; for a continuous one, the mean and standard deviation of each component. `n_actions` (env ->
+    size of its Discrete space) lists every action, those never chosen at 0.0; without it, those seen."""
+    tables = []
+    for env in sorted({s["env"] for s in steps}):
+        group = [s for s in steps if s["env"] == env]
+        runs = sorted({(s["algo"], s["tag"], int(s["seed"])) for s in group})
+        if "action" in group[0]:
+            actions = sorted({int(s["action"]) for s in group}
+                             | set(range((n_actions or {}).get(env, 0))))
+            lines = [f"| {env} | steps | " + " | ".join(f"action {a} [%]" for a in actions)
+                     + " | longest repeat |", "|---" * (len(actions) + 3) + "|"]
+        else:
+            dims = sorted(k for k in group[0] if k.startswith("action."))
+            lines = [f"| {env} | steps | " + " | ".join(f"{d} mean (std)" for d in dims) + " |",
+                     "|---" * (len(dims) + 2) + "|"]
+        for algo, tag, seed in runs:
+            mine = [s for s in group if (s["algo"], s["tag"], int(s["seed"])) == (algo, tag, seed)]
+            name = f"{algo}{f' [{tag}]' if tag else ''} seed {seed}"
+            if "action" in group[0]:
+                counts = Counter(int(s["action"]) for s in mine)
+                repeat = max(longest_repeat([int(s["action"]) for s in mine if s["episode"] == e])
+                             for e in {s["episode"] for s in mine})
+                shares = " | ".join(f"{100 * counts[a] / len(mine):.1f}" for a in actions)
+                lines.append(f"| {name} | {len(mine)} | {shares} | {repeat} |")
+            else:
+                stats = " | ".join(f"{np.mean([float(s[d]) for s in mine]):.3f} "
+                                   f"({np.std([float(s[d]) for s in mine]):.3f})" for d in dims)
+                lines.append(f"| {name} | {len(mine)} | {stats} |")
+        tables.append("\n".join(lines))
+    return "\n\n".join(tables) + "\n"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -148,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-kwargs", default=None, metavar="JSON",
                    help="build every run's env with these gymnasium.make kwargs (a JSON object; '{}': the "
                         "env's defaults) instead of the run's own")
+    p.add_argument("--record-steps", action="store_true",
+                   help="also write <out>/steps.csv (observation, action, reward, distance of every step) "
+                        "and print the action shares of each run")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", default=None, help="folder of evaluation.csv (default <root>/plots)")
     return p
@@ -178,7 +273,9 @@ def main(argv=None) -> int:
     if not runs:
         print(f"evaluate: no run dir with checkpoint.pt below {root}", file=sys.stderr)
         return 1
-    rows = evaluate(runs, args.episodes, args.seed, deterministic=not args.stochastic, env_kwargs=env_kwargs)
+    steps = [] if args.record_steps else None
+    rows = evaluate(runs, args.episodes, args.seed, deterministic=not args.stochastic, env_kwargs=env_kwargs,
+                    steps=steps)
     out = Path(args.out) if args.out else root / "plots"
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "evaluation.csv", "w", newline="") as f:
@@ -187,6 +284,19 @@ def main(argv=None) -> int:
         writer.writerows(rows)
     print(summary(rows), end="")
     print(f"wrote {out / 'evaluation.csv'}")
+    if steps is not None:
+        fields = list(dict.fromkeys(key for row in steps for key in row))  # union, first-seen order
+        with open(out / "steps.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields, restval="")
+            writer.writeheader()
+            writer.writerows(steps)
+        print()
+        import envs  # our envs fix their action space by class, whatever the config: the defaults tell it
+
+        spaces = {env: envs.make(env).action_space for env in {run.env for run in runs}}
+        print(action_summary(steps, {env: int(space.n) for env, space in spaces.items()
+                                     if isinstance(space, gym.spaces.Discrete)}), end="")
+        print(f"wrote {out / 'steps.csv'}")
     return 0
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,3 +121,82 @@ def test_brake_line_stats_count_only_steps_at_rest_before_the_line():
     assert evaluate.brake_line_stats([dict(speed=0.0, past_brake_line=False)] * 5) == {"standstill": 5,
                                                                                        "line_speed": ""}
     assert evaluate.brake_line_stats([dict(speed=0.0, cause=None)]) == {"standstill": "", "line_speed": ""}
+
+
+def test_record_steps_writes_every_step_and_the_action_shares_of_each_run(tmp_path, capsys):
+    """--record-steps: steps.csv has one row per step of every episode, whose rewards add up to the episode's
+    return, whose first observation is the env's reset observation, and whose action shares are printed."""
+    import envs
+
+    root = tmp_path / "exp"
+    run_dir = root / "lanekeeping-relative" / "dqn" / "seed0"
+    DQN("lanekeeping-relative", seed=0, buffer_size=500, learning_starts=100, batch_size=16,
+        hidden_sizes=(16,), exploration_steps=200).learn(300, run_dir=run_dir)
+    (run_dir / "spec.json").write_text(json.dumps({"env": "lanekeeping-relative", "algo": "dqn", "tag": "",
+                                                   "seed": 0, "total_steps": 300}))
+    (run_dir / "done.json").write_text(json.dumps({"total_steps": 300}))
+    capsys.readouterr()
+    assert evaluate.main([str(root), "--episodes", "2", "--record-steps", "--out", str(tmp_path / "o")]) == 0
+    printed = capsys.readouterr().out
+    episodes = list(csv.DictReader(open(tmp_path / "o" / "evaluation.csv")))
+    steps = list(csv.DictReader(open(tmp_path / "o" / "steps.csv")))
+    names = envs.make("lanekeeping-relative").unwrapped.OBS_NAMES
+    assert list(steps[0]) == ["env", "algo", "tag", "seed", "episode", "env_seed", "step",
+                              *[f"obs.{n}" for n in names], "action", "reward", "distance"]
+    for episode in episodes:
+        mine = [s for s in steps if s["episode"] == episode["episode"]]
+        assert [int(s["step"]) for s in mine] == list(range(int(episode["length"])))
+        assert sum(float(s["reward"]) for s in mine) == pytest.approx(float(episode["return"]))
+        assert float(mine[-1]["distance"]) == pytest.approx(float(episode["distance"]))
+    # the first row holds the reset observation; the actions are the checkpoint's greedy choices
+    agent = DQN.load(run_dir / "checkpoint.pt")
+    obs, _ = agent.env.reset(seed=int(steps[0]["env_seed"]))
+    assert [float(steps[0][f"obs.{n}"]) for n in names] == pytest.approx(obs.tolist())
+    assert int(steps[0]["action"]) == agent.predict(obs)
+    later = steps[5]
+    assert int(later["action"]) == agent.predict(np.array([float(later[f"obs.{n}"]) for n in names],
+                                                          dtype=np.float32))
+    counts = Counter(int(s["action"]) for s in steps)
+    row = next(line for line in printed.splitlines() if line.startswith("| dqn seed 0 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert int(cells[1]) == len(steps)
+    header = next(line for line in printed.splitlines()
+                  if line.startswith("| lanekeeping-relative | steps |"))
+    assert header.count("[%]") == 9  # all 9 steering increments, also those never chosen
+    assert [float(c) for c in cells[2:-1]] == pytest.approx(
+        [round(100 * counts[a] / len(steps), 1) for a in range(9)], abs=0.051)
+    assert int(cells[-1]) == max(evaluate.longest_repeat([int(s["action"]) for s in steps
+                                                          if s["episode"] == e["episode"]]) for e in episodes)
+
+
+def test_longest_repeat_and_the_continuous_action_summary():
+    assert evaluate.longest_repeat([]) == 0
+    assert evaluate.longest_repeat([4]) == 1
+    assert evaluate.longest_repeat([1, 1, 2, 2, 2, 1, 3, 3]) == 3
+    assert evaluate.longest_repeat([0, 1, 0, 1]) == 1
+
+    import envs
+
+    class Sine:  # a scripted continuous policy: steer = 0.5 sin(t / 5)
+        t = 0
+
+        def predict(self, obs, deterministic=True):
+            self.t += 1
+            return np.array([0.5 * np.sin(self.t / 5)], dtype=np.float32)
+
+    env = envs.make("lanekeeping")
+    steps = []
+    result = evaluate.rollout(Sine(), env, 7, True, steps)
+    assert len(steps) == result["length"] and [s["step"] for s in steps] == list(range(result["length"]))
+    assert "action" not in steps[0] and steps[0]["action.0"] == pytest.approx(0.5 * np.sin(0.2))
+    assert steps[1]["obs.previous_steer"] != 0.0  # what the policy saw after its first steer
+    table = evaluate.action_summary([{**s, "env": "lanekeeping", "algo": "sac", "tag": "", "seed": 0,
+                                      "episode": 0} for s in steps])
+    want = [0.5 * np.sin(t / 5) for t in range(1, result["length"] + 1)]
+    assert f"| sac seed 0 | {len(steps)} | {np.mean(want):.3f} ({np.std(want):.3f}) |" in table
+    discrete = [{"env": "e", "algo": "dqn", "tag": "", "seed": 1, "episode": e, "action": a}
+                for e, a in [(0, 2), (0, 2), (0, 5), (1, 5), (1, 5), (1, 5)]]
+    assert "| dqn seed 1 | 6 | 33.3 | 66.7 | 3 |" in evaluate.action_summary(discrete)
+    listed = evaluate.action_summary(discrete, {"e": 6})
+    assert listed.splitlines()[0].count("[%]") == 6
+    assert "| dqn seed 1 | 6 | 0.0 | 0.0 | 33.3 | 0.0 | 0.0 | 66.7 | 3 |" in listed
