@@ -89,6 +89,8 @@ class StepRecorder(gym.Wrapper):
         super().__init__(env)
         self.steps: list[dict] = []
         self._obs = None
+        names = getattr(env.unwrapped, "OBS_NAMES", ()) or ()
+        self._obs_keys = tuple(f"obs.{n}" for n in names)  # the env's names, then indices past them
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -97,9 +99,9 @@ class StepRecorder(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        names = getattr(self.env.unwrapped, "OBS_NAMES", ()) or ()
         seen = np.asarray(self._obs, dtype=np.float64).ravel()  # (obs_dim,)
-        row = {f"obs.{names[i] if i < len(names) else i}": float(x) for i, x in enumerate(seen)}
+        keys = self._obs_keys
+        row = {keys[i] if i < len(keys) else f"obs.{i}": float(x) for i, x in enumerate(seen)}
         if isinstance(self.env.action_space, gym.spaces.Discrete):
             row["action"] = int(np.asarray(action).item())
         else:
@@ -197,7 +199,9 @@ def action_summary(steps: list[dict], n_actions: dict[str, int] | None = None) -
     tables = []
     for env in sorted({s["env"] for s in steps}):
         group = [s for s in steps if s["env"] == env]
-        runs = sorted({(s["algo"], s["tag"], int(s["seed"])) for s in group})
+        by_run: dict[tuple, list[dict]] = {}  # (algo, tag, seed) -> that run's rows, in order
+        for s in group:
+            by_run.setdefault((s["algo"], s["tag"], int(s["seed"])), []).append(s)
         if "action" in group[0]:
             actions = sorted({int(s["action"]) for s in group}
                              | set(range((n_actions or {}).get(env, 0))))
@@ -207,13 +211,14 @@ def action_summary(steps: list[dict], n_actions: dict[str, int] | None = None) -
             dims = sorted(k for k in group[0] if k.startswith("action."))
             lines = [f"| {env} | steps | " + " | ".join(f"{d} mean (std)" for d in dims) + " |",
                      "|---" * (len(dims) + 2) + "|"]
-        for algo, tag, seed in runs:
-            mine = [s for s in group if (s["algo"], s["tag"], int(s["seed"])) == (algo, tag, seed)]
+        for (algo, tag, seed), mine in sorted(by_run.items()):
             name = f"{algo}{f' [{tag}]' if tag else ''} seed {seed}"
             if "action" in group[0]:
                 counts = Counter(int(s["action"]) for s in mine)
-                repeat = max(longest_repeat([int(s["action"]) for s in mine if s["episode"] == e])
-                             for e in {s["episode"] for s in mine})
+                by_episode: dict = {}  # episode -> its actions, in order
+                for s in mine:
+                    by_episode.setdefault(s["episode"], []).append(int(s["action"]))
+                repeat = max(longest_repeat(a) for a in by_episode.values())
                 shares = " | ".join(f"{100 * counts[a] / len(mine):.1f}" for a in actions)
                 lines.append(f"| {name} | {len(mine)} | {shares} | {repeat} |")
             else:
