@@ -66,6 +66,33 @@ def test_log_prob_matches_transformed_distribution():
     assert torch.isfinite(big).all()
 
 
+def test_squashed_gaussian_entropy_peaks_below_uniform():
+    """The policies' entropy plateau (docs/results.md section 6): a tanh-squashed Gaussian on [-1, 1] has at
+    most about 0.684 nats per dimension (mean 0, std about 0.87), a little below the uniform's log 2; at the
+    std clamp's maximum (exp(LOG_STD_MAX)) the mass sits at the bounds and the entropy is far lower."""
+    # the reference: H = H(normal) + E[log(1 - tanh(u)^2)], by quadrature on a fine grid, mean 0
+    x = np.linspace(-60.0, 60.0, 600_001)
+    log_jacobian = math.log(4.0) - 2.0 * (np.abs(x) + np.log1p(np.exp(-2.0 * np.abs(x))))  # log(1 - tanh^2)
+
+    def quadrature(std):
+        density = np.exp(-0.5 * (x / std) ** 2) / (std * math.sqrt(2 * math.pi))
+        normal_entropy = 0.5 * math.log(2 * math.pi * math.e * std ** 2)
+        return normal_entropy + float(np.sum(density * log_jacobian)) * (x[1] - x[0])
+
+    stds = [0.5, 0.7, 0.8, 0.87, 0.95, 1.1, 1.5, math.exp(sac.LOG_STD_MAX)]
+    exact = [quadrature(s) for s in stds]
+    gen = torch.Generator().manual_seed(0)
+    for std, h in zip(stds, exact, strict=True):
+        log_std = torch.full((400_000, 1), math.log(std), dtype=torch.float64)
+        u = log_std.exp() * torch.randn(400_000, 1, generator=gen, dtype=torch.float64)
+        log_prob = squashed_gaussian_log_prob(u, torch.zeros_like(u), log_std, torch.zeros(1))  # (n,)
+        standard_error = log_prob.std().item() / math.sqrt(len(log_prob))  # of the mean
+        assert abs(-log_prob.mean().item() - h) < 5 * standard_error, std
+    assert max(exact) == pytest.approx(0.6836, abs=5e-4) and max(exact) < math.log(2.0) - 0.009
+    assert stds[int(np.argmax(exact))] == 0.87  # the maximum is at std 0.874
+    assert exact[-1] < -7.0  # the clamp's widest policy is almost two point masses at -1 and 1
+
+
 def test_actions_respect_asymmetric_bounds():
     env = BoxEnv()
     agent = SAC(env, **{**TINY, "learning_starts": 50})
