@@ -24,6 +24,11 @@ run without `done.json` is skipped unless `--include-unfinished`) and writes to 
   Discrete QRSAC / IQNSAC over Discrete SAC; same override tag), each with a 95% stratified-bootstrap
   percentile CI. With several envs, an "all envs" row aggregates min-max normalised scores.
 - `final_scores.csv`: one row per run (env, algo, tag, seed, final score, steps used).
+- With `--metrics alpha entropy ...`: `metrics_<env>.png` and `metrics_<env>.csv`, the training diagnostics
+  that each run logs in `metrics.csv` (a row per 1000 steps: losses, alpha, entropy, mean q, ...). A panel
+  per column, a curve per variant: the mean over its runs at each logged step, with the runs' range (min to
+  max) shaded, up to the same common end as the curves. A column whose values are all positive and span more
+  than a decade (alpha, often a loss) gets a log axis. The CSV has one row per (variant, column, step).
 
 The `rliable` package is not used: its `arch` dependency (7.2) fails to import with pandas 3. The
 estimators here are the same (IQM = 25% trimmed mean as scipy.stats.trim_mean; P(X > Y) as the
@@ -216,6 +221,42 @@ def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
     steps = np.array([int(float(r[i_step])) for r in body], dtype=np.int64)
     rets = np.array([float(r[i_ret]) for r in body], dtype=np.float64)
     return steps, rets
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """A run's metrics.csv as column -> float array (one value per logged row; empty or non-numeric: nan)."""
+    def number(text: str) -> float:
+        try:
+            return float(text)
+        except ValueError:
+            return math.nan
+
+    if not path.exists():
+        return {}
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return {}
+    header, body = rows[0], [r for r in rows[1:] if r]
+    return {name: np.array([number(r[i]) if i < len(r) else math.nan for r in body], dtype=np.float64)
+            for i, name in enumerate(header)}
+
+
+def metric_band(tables: list[dict[str, np.ndarray]], column: str, end: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, min, max) of `column` over runs at the steps that every run logged, up to `end`.
+
+    tables: each run's `read_metrics`. A step where some run's value is nan averages the others; a step
+    where all are nan is dropped."""
+    common = set.intersection(*(set(t["step"].astype(np.int64).tolist()) for t in tables))
+    steps = np.array(sorted(s for s in common if s <= end), dtype=np.int64)  # (S,)
+    values = np.empty((len(tables), len(steps)))  # (runs, S)
+    for i, t in enumerate(tables):
+        where = {int(s): j for j, s in enumerate(t["step"])}
+        values[i] = t[column][[where[int(s)] for s in steps]]
+    keep = ~np.isnan(values).all(axis=0)
+    values, steps = values[:, keep], steps[keep]
+    return steps, np.nanmean(values, axis=0), np.nanmin(values, axis=0), np.nanmax(values, axis=0)
 
 
 def is_unfinished(run_dir: Path, spec: dict) -> bool:
@@ -433,6 +474,74 @@ def curves_figure(data: EnvData, window: int, confidence: float, panel_by: str, 
     return fig
 
 
+def metrics_table(data: EnvData, columns: list[str]) -> dict[str, dict[str, tuple]]:
+    """column -> variant -> `metric_band` over the variant's runs, for the variants whose runs all log it.
+
+    Raises ValueError naming the env and the columns its runs log when no variant logs one of `columns`."""
+    tables = {v: [read_metrics(r.run_dir / "metrics.csv") for r in runs] for v, runs in data.runs.items()}
+    bands: dict[str, dict[str, tuple]] = {}
+    for column in columns:
+        having = {v: ts for v, ts in tables.items() if ts and all(column in t and "step" in t for t in ts)}
+        if not having:
+            logged = sorted({c for ts in tables.values() for t in ts for c in t} - {"step"})
+            raise ValueError(f"no run of {data.env} logs the metrics column {column!r}; "
+                             f"its runs log {logged}")
+        bands[column] = {v: metric_band(ts, column, data.end) for v, ts in sorted(
+            having.items(), key=lambda kv: _variant_key(kv[0]))}
+    return bands
+
+
+def metrics_figure(data: EnvData, bands: dict[str, dict[str, tuple]], title: str):
+    """The training diagnostics of one env: a panel per metrics column, a curve per variant (the mean over
+    its runs), the runs' range shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ncols = len(bands) if len(bands) <= 3 else math.ceil(len(bands) / 2)  # 4 panels: 2 x 2
+    nrows = math.ceil(len(bands) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.5 * ncols, 4.0 * nrows), squeeze=False,
+                             layout="constrained")
+    for ax in axes.flat[len(bands):]:
+        ax.set_visible(False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    order = sorted(data.runs, key=_variant_key)  # a variant keeps its colour in every panel
+    for ax, (column, by_variant) in zip(axes.flat, bands.items(), strict=False):
+        for variant, (steps, mean, lo, hi) in by_variant.items():
+            run = data.runs[variant][0]
+            agent = run.agent or run.algo
+            name = f"{agent} [{run.tag}]" if run.tag else agent
+            label = wrap_label(f"{name} (n={len(data.runs[variant])})")
+            color = colors[order.index(variant) % len(colors)]
+            ax.plot(steps, mean, color=color, lw=1.6, label=label)
+            ax.fill_between(steps, lo, hi, color=color, alpha=0.2, lw=0)
+        finite = np.concatenate([np.concatenate([b[2], b[3]]) for b in by_variant.values()])
+        finite = finite[np.isfinite(finite)]
+        if len(finite) and finite.min() > 0 and finite.max() / finite.min() > 10:
+            ax.set_yscale("log")
+        ax.set_title(column)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+    axes.flat[0].legend(loc="best", fontsize=9)
+    fig.suptitle(f"{title}{data.env}: training metrics (metrics.csv), mean over runs, range shaded")
+    return fig
+
+
+def write_metrics_csv(bands: dict[str, dict[str, tuple]], data: EnvData, path: Path) -> Path:
+    """One row per (variant, column, step): n runs, mean, min, max."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["variant", "column", "step", "n", "mean", "min", "max"])
+        for column, by_variant in bands.items():
+            for variant, (steps, mean, lo, hi) in by_variant.items():
+                for row in zip(steps, mean, lo, hi, strict=True):
+                    writer.writerow([variant, column, int(row[0]), len(data.runs[variant]),
+                                     *(f"{x:.6g}" for x in row[1:])])
+    return path
+
+
 def aggregates_figure(rows: list[dict], confidence: float, title: str):
     """One row of panels per env: IQM per variant, P(X > Y) per comparison, each with its bootstrap CI."""
     import matplotlib
@@ -565,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra P(X > Y) comparison of two variants (as named in summary.md: algo [tag]); "
                         "repeatable")
     p.add_argument("--title", default=None, help="title prefix (default: the experiment name)")
+    p.add_argument("--metrics", nargs="+", default=[], metavar="COLUMN",
+                   help="also plot these metrics.csv columns (e.g. alpha entropy q_mean): "
+                        "metrics_<env>.png and .csv")
     p.add_argument("--include-unfinished", action="store_true",
                    help="also plot experiment runs without done.json (the curves then end at the shortest)")
     return p
@@ -609,6 +721,15 @@ def main(argv=None) -> int:
         envs.append(data)
         fig = curves_figure(data, args.window, args.confidence, args.panel_by, title, args.ci, args.reps)
         print(f"wrote {save_figure(fig, out / ('curves_' + env.replace('/', '_') + '.png'))}")
+        if args.metrics:
+            try:
+                bands = metrics_table(data, args.metrics)
+            except ValueError as e:
+                print(f"plot: --metrics: {e}", file=sys.stderr)
+                return 2
+            stem = "metrics_" + env.replace("/", "_")
+            print(f"wrote {save_figure(metrics_figure(data, bands, title), out / (stem + '.png'))}")
+            print(f"wrote {write_metrics_csv(bands, data, out / (stem + '.csv'))}")
     rows = aggregate(envs, args.reps, args.confidence, extra)
     print(f"wrote {save_figure(aggregates_figure(rows, args.confidence, title), out / 'aggregates.png')}")
     (out / "summary.md").write_text(markdown(rows, envs, args, root.resolve().name))

@@ -360,6 +360,70 @@ def test_variants_filter_and_unknown_variant_names_are_errors(tmp_path, capsys):
     assert "is not X:Y" in capsys.readouterr().err
 
 
+def _write_metrics(run_dir: Path, header: list[str], rows: list[list]) -> None:
+    with open(run_dir / "metrics.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(rows)
+
+
+def test_metric_band_by_hand():
+    a = {"step": np.array([1000.0, 2000.0, 3000.0]), "alpha": np.array([0.8, 0.4, 0.2])}
+    b = {"step": np.array([1000.0, 2000.0, 3000.0, 4000.0]), "alpha": np.array([0.6, np.nan, 0.1, 0.05])}
+    steps, mean, lo, hi = plot.metric_band([a, b], "alpha", end=10_000)
+    assert steps.tolist() == [1000, 2000, 3000]  # 4000: only b logged it
+    assert np.allclose(mean, [0.7, 0.4, 0.15]) and np.allclose(lo, [0.6, 0.4, 0.1])
+    assert np.allclose(hi, [0.8, 0.4, 0.2])  # 2000: b's nan leaves a alone
+    steps, mean, _, _ = plot.metric_band([a, b], "alpha", end=2500)  # the curves' common end
+    assert steps.tolist() == [1000, 2000]
+    c = {"step": np.array([1000.0, 2000.0]), "alpha": np.array([np.nan, 0.3])}
+    assert plot.metric_band([c], "alpha", end=10_000)[0].tolist() == [2000]  # all-nan steps are dropped
+
+
+def test_metrics_figure_and_table(tmp_path, capsys):
+    root = tmp_path / "exp"
+    header = ["step", "time", "critic_loss", "alpha", "entropy"]
+    for seed in range(3):
+        for algo, agent, rate in (("sac", "SAC", 0.5), ("qrsac", "QRSAC", 0.6)):
+            run_dir = _fake_run(root, "combined", algo, seed, [(500, 10.0 * seed)] * 10, agent=agent)
+            rows = [[k * 1000, k, "" if k == 1 else 0.1 * k, rate ** k, 1.3 - 0.1 * k - 0.01 * seed]
+                    for k in range(1, 6)]
+            _write_metrics(run_dir, header, rows[:4] if (algo, seed) == ("qrsac", 2) else rows)
+        dqn_dir = _fake_run(root, "combined", "dqn", seed, [(500, 5.0)] * 10, agent="DQN")
+        _write_metrics(dqn_dir, ["step", "time", "loss", "epsilon"], [[1000, 1.0, 0.5, 0.9]])
+    out = tmp_path / "p"
+    assert plot.main([str(root), "--window", "500", "--reps", "20", "--out", str(out),
+                      "--metrics", "alpha", "entropy", "critic_loss"]) == 0
+    assert (out / "metrics_combined.png").stat().st_size > 0
+    rows = list(csv.DictReader(open(out / "metrics_combined.csv")))
+    # dqn logs none of the three; qrsac's seed 2 stops at 4000, so qrsac has 4 steps, sac 5 (loss: 4, 3)
+    counts = {(c, v): sum(r["column"] == c and r["variant"] == v for r in rows)
+              for c in ("alpha", "entropy", "critic_loss") for v in ("sac", "qrsac", "dqn")}
+    assert counts == {("alpha", "sac"): 5, ("alpha", "qrsac"): 4, ("alpha", "dqn"): 0,
+                      ("entropy", "sac"): 5, ("entropy", "qrsac"): 4, ("entropy", "dqn"): 0,
+                      ("critic_loss", "sac"): 4, ("critic_loss", "qrsac"): 3, ("critic_loss", "dqn"): 0}
+    row = next(r for r in rows if (r["variant"], r["column"], r["step"]) == ("sac", "entropy", "2000"))
+    assert (row["n"], float(row["mean"]), float(row["min"]), float(row["max"])) == ("3", 1.09, 1.08, 1.1)
+    row = next(r for r in rows if (r["variant"], r["column"], r["step"]) == ("qrsac", "alpha", "3000"))
+    assert float(row["mean"]) == pytest.approx(0.216)
+
+    data = plot.analyse_env("combined", plot.load_runs(root), window=500, final_window=500, points=50)
+    fig = plot.metrics_figure(data, plot.metrics_table(data, ["alpha", "entropy"]), "combined: ")
+    assert [ax.get_title() for ax in fig.axes] == ["alpha", "entropy"]
+    assert [ax.get_yscale() for ax in fig.axes] == ["log", "linear"]  # alpha spans 0.6 to 0.5^5 = 0.031
+    assert len(fig.axes[0].get_lines()) == 2  # sac and qrsac; dqn logs no alpha
+    assert _layout_problems(fig) == []
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    # a column no run logs is an error naming what the runs do log
+    capsys.readouterr()
+    assert plot.main([str(root), "--window", "500", "--reps", "20", "--out", str(out),
+                      "--metrics", "alpah"]) == 2
+    err = capsys.readouterr().err
+    assert "'alpah'" in err and "combined" in err and "'alpha', 'critic_loss', 'entropy'" in err
+
+
 def _documented_plot_commands() -> list[tuple[str, list[str]]]:
     """Every `python scripts/plot.py ...` command of README.md and docs/results.md, as argv lists."""
     repo = Path(__file__).resolve().parents[1]
