@@ -25,10 +25,11 @@ run without `done.json` is skipped unless `--include-unfinished`) and writes to 
   percentile CI. With several envs, an "all envs" row aggregates min-max normalised scores.
 - `final_scores.csv`: one row per run (env, algo, tag, seed, final score, steps used).
 - With `--metrics alpha entropy ...`: `metrics_<env>.png` and `metrics_<env>.csv`, the training diagnostics
-  that each run logs in `metrics.csv` (a row per 1000 steps: losses, alpha, entropy, mean q, ...). A panel
-  per column, a curve per variant: the mean over its runs at each logged step, with the runs' range (min to
-  max) shaded, up to the same common end as the curves. A column whose values are all positive and span more
-  than a decade (alpha, often a loss) gets a log axis. The CSV has one row per (variant, column, step).
+  that each run logs in `metrics.csv` (by default a row per 1000 steps: losses, alpha, entropy, mean q). A
+  panel per column, a curve per variant: the mean over its runs at each logged step, with the runs' range
+  (min to max) shaded, up to the same common end as the curves. A column whose values are all positive and
+  span more than a decade (alpha, often a loss) gets a log axis. The CSV has one row per (variant, column,
+  step).
 
 The `rliable` package is not used: its `arch` dependency (7.2) fails to import with pandas 3. The
 estimators here are the same (IQM = 25% trimmed mean as scipy.stats.trim_mean; P(X > Y) as the
