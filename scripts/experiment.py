@@ -38,7 +38,9 @@ from the start.
 runs with N threads, since the thread count changes the order of float sums.
 
 Each run's `spec.json` records the algorithm, env, seed and overrides; launching a different config into
-an existing run directory is refused (use another `--name`, or delete the directory).
+an existing run directory is refused (use another `--name`, or delete the directory), and `--dry-run` marks
+such directories and fails the same way. `--set` names no override dir, so a new `--set` value meets the
+preset's runs there; `--grid FIELD=V` with one value gives the runs their own `FIELD=V` dir.
 
 An override whose key starts with `env.` is not a config field but a keyword argument of the env, handed to
 the agent CLI's `--env-kwargs` (`split_env_overrides`): the dots nest, so `env.config.speed_reward_scale=30`
@@ -676,20 +678,29 @@ class Progress:
         return self.steps[run_dir] - old
 
 
-def check_specs(runs: list[RunSpec]) -> None:
-    """Refuse to launch a config into a run dir that holds another one; write spec.json of new runs."""
-    conflicts = []
-    for spec in runs:
-        path = Path(spec.run_dir) / "spec.json"
-        old = read_json(path)
-        if old is not None:
-            old_identity = {k: old.get(k) for k in ("algo", "env", "seed", "overrides")}
-            if old_identity != json.loads(json.dumps(spec.identity())):
-                conflicts.append(f"{spec.run_dir}: holds {old_identity}, asked for {spec.identity()}")
+def spec_conflict(spec: RunSpec) -> str | None:
+    """What the run dir's spec.json holds if it is another run than `spec` (None if it is the same or new)."""
+    old = read_json(Path(spec.run_dir) / "spec.json")
+    if old is None:
+        return None
+    old_identity = {k: old.get(k) for k in ("algo", "env", "seed", "overrides")}
+    if old_identity == json.loads(json.dumps(spec.identity())):
+        return None
+    return f"{spec.run_dir}: holds {old_identity}, asked for {spec.identity()}"
+
+
+def refuse_conflicts(runs: list[RunSpec]) -> None:
+    """SystemExit naming every run dir that holds another config than asked for."""
+    conflicts = [c for c in map(spec_conflict, runs) if c is not None]
     if conflicts:
         raise SystemExit("experiment: run directories hold other configs "
                          "(use another --name or delete them):\n"
                          + "\n".join(conflicts))
+
+
+def check_specs(runs: list[RunSpec]) -> None:
+    """Refuse to launch a config into a run dir that holds another one; write spec.json of new runs."""
+    refuse_conflicts(runs)
     for spec in runs:
         Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
         write_json(Path(spec.run_dir) / "spec.json", spec.record())
@@ -845,10 +856,15 @@ def main(argv=None) -> int:
     runs = [replace(r, **settings) for r in runs]
     if args.dry_run:
         for r in runs:
-            state = "done" if is_done(r) else (f"at step {last_step(r.run_dir)}" if Path(r.run_dir).exists()
-                                               else "new")
+            if spec_conflict(r) is not None:
+                state = "holds another config"
+            elif is_done(r):
+                state = "done"
+            else:
+                state = f"at step {last_step(r.run_dir)}" if Path(r.run_dir).exists() else "new"
             print(f"{r.run_dir}  [{state}]  {r.total_steps} steps  {json.dumps(r.overrides)}")
         print(f"{len(runs)} runs")
+        refuse_conflicts(runs)  # what the launch would refuse, the dry run refuses too
         return 0
     if args.launcher == "local":
         cores = os.cpu_count() or 1

@@ -144,6 +144,27 @@ def test_a_different_config_in_an_existing_run_dir_is_refused(tmp_path):
         experiment.check_specs(experiment.build_runs([{**spec, "overrides": {"gamma": 0.5}}], "e", tmp_path))
 
 
+def test_dry_run_names_a_run_dir_that_holds_another_config(tmp_path, capsys):
+    # `--set` names no override dir, so a new --set value lands in the preset's run dirs: the dry run must not
+    # list them as done (the launch refuses them), it must say so and fail as the launch would
+    base = ["--name", "e", "--algos", "dqn", "--envs", "cartpole", "--seeds", "2", "--total-steps", "10",
+            "--results", str(tmp_path), "--dry-run"]
+    assert experiment.main(base + ["--set", "gamma=0.9"]) == 0
+    assert "[new]" in capsys.readouterr().out
+    runs = experiment.build_runs([dict(algos=["dqn"], envs=["cartpole"], seeds=2, total_steps=10,
+                                       overrides={"gamma": 0.9})], "e", tmp_path)
+    experiment.check_specs(runs)
+    for r in runs:
+        experiment.write_json(Path(r.run_dir) / "done.json", {"total_steps": 10})
+    assert experiment.main(base + ["--set", "gamma=0.9"]) == 0
+    assert capsys.readouterr().out.count("[done]") == 2
+    with pytest.raises(SystemExit, match="hold other configs") as err:
+        experiment.main(base + ["--set", "gamma=0.5"])
+    assert "gamma': 0.9" in str(err.value) and "gamma': 0.5" in str(err.value)
+    out = capsys.readouterr().out
+    assert out.count("[holds another config]") == 2 and "[done]" not in out
+
+
 def test_env_overrides_nest_into_env_kwargs_and_malformed_ones_are_refused(tmp_path):
     assert experiment.split_env_overrides({"gamma": 0.9, "env.config.speed_reward_scale": 30,
                                            "env.config.overspeed_weight": 3.75, "env.render_mode": None}) == (
@@ -546,7 +567,7 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
 
     data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
     runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
-    assert len(runs) == 5 * (6 + 1 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3)
+    assert len(runs) == 5 * (6 + 1 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3 + 1)
     driving = set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
     cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac",
                                  "--envs", "cruisecontrol", *common]), "driving", tmp_path)
@@ -563,9 +584,12 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
                                       "--grid", "env.config.speed_reward_scale=30",
                                       "--grid", "env.config.overspeed_weight=3.75", *common]),
                          "driving", tmp_path)
-    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == len(cruise_band) == 5
+    combined_alpha = _specs(_cli_groups(["--algos", "qrsac", "--envs", "combined", "--grid", "alpha=0.1",
+                                         *common]), "driving", tmp_path)
+    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == len(cruise_band) \
+        == len(combined_alpha) == 5
     assert set(cruise) | set(dqn_c500) | set(deep_state) | set(cruise_c500) | set(cruise_al) \
-        | set(cruise_band) <= driving
+        | set(cruise_band) | set(combined_alpha) <= driving
     import dsac.iqnsac
     import dsac.qrsac
 
