@@ -567,7 +567,7 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
 
     data = experiment.load_grid_file(ROOT / "experiments" / "driving.toml")
     runs = experiment.build_runs(experiment.groups_from(data, {}), data["name"], tmp_path)
-    assert len(runs) == 5 * (6 + 1 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3 + 1)
+    assert len(runs) == 5 * (6 + 1 + 1 + 1 + 6 + 1 + 1 + 1 + 3 + 1 + 3 + 2)
     driving = set(_specs(experiment.groups_from(data, {}), data["name"], tmp_path))
     cruise = _specs(_cli_groups(["--algos", "dqn", "qrdqn", "discrete_sac", "qrsac",
                                  "--envs", "cruisecontrol", *common]), "driving", tmp_path)
@@ -584,10 +584,10 @@ def test_experiment_files_are_the_documented_runs(tmp_path):
                                       "--grid", "env.config.speed_reward_scale=30",
                                       "--grid", "env.config.overspeed_weight=3.75", *common]),
                          "driving", tmp_path)
-    combined_alpha = _specs(_cli_groups(["--algos", "qrsac", "--envs", "combined", "--grid", "alpha=0.1",
-                                         *common]), "driving", tmp_path)
-    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == len(cruise_band) \
-        == len(combined_alpha) == 5
+    combined_alpha = _specs(_cli_groups(["--algos", "sac", "qrsac", "--envs", "combined",
+                                         "--grid", "alpha=0.1", *common]), "driving", tmp_path)
+    assert len(dqn_c500) == len(deep_state) == len(cruise_c500) == len(cruise_al) == len(cruise_band) == 5
+    assert len(combined_alpha) == 10
     assert set(cruise) | set(dqn_c500) | set(deep_state) | set(cruise_c500) | set(cruise_al) \
         | set(cruise_band) | set(combined_alpha) <= driving
     import dsac.iqnsac
