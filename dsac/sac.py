@@ -1016,7 +1016,8 @@ def evaluate_policy(agent, n_episodes: int, seed: int, env=None) -> dict:
             returns[i] += float(reward)
             lengths[i] += 1
             done = terminated or truncated
-        causes.append(str(info.get("cause", "terminated" if terminated else "truncated")))
+        cause = info.get("cause")  # the driving envs' end cause; None at their time limit
+        causes.append(str(cause) if cause is not None else ("terminated" if terminated else "truncated"))
     return {"returns": returns, "lengths": lengths, "causes": causes}
 
 

@@ -596,6 +596,19 @@ def test_make_kwargs_are_kept_for_evaluation(how, trained_agent):
     assert np.array_equal(agent.evaluate(3, seed=10**6), np.full(3, 5.0))
 
 
+def test_driving_episodes_cut_by_the_time_limit_end_truncated():
+    """The driving envs give info["cause"] = None at their time limit: that end is 'truncated' (the
+    evaluation.json key), not 'None'; an early end keeps the env's cause."""
+    agent = DQN("cruisecontrol", env_kwargs={"max_episode_steps": 5}, seed=1, **SMALL)
+    assert evaluate_policy(agent, 2, 10**6)["causes"] == ["truncated"] * 2
+    agent = DQN("cruisecontrol", env_kwargs={"config": {"road_length": 20.0, "brake_line": 5.0}}, seed=1,
+                **SMALL)
+    with torch.no_grad():  # full throttle (the last level) into the barrier
+        agent.q_net.layers[-1].weight.zero_()
+        agent.q_net.layers[-1].bias.copy_(torch.tensor([0.0] * 6 + [10.0]))
+    assert evaluate_policy(agent, 1, 10**6)["causes"] == ["collision"]
+
+
 def test_make_kwarg_of_the_env_is_kept():
     """An argument of the env itself (CartPole's Sutton-Barto reward: 0 per step, -1 at the fall)."""
     agent = DQN(gym.make("CartPole-v1", sutton_barto_reward=True), seed=0, **SMALL)
