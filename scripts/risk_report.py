@@ -8,8 +8,11 @@ Reads the per-episode rows that `scripts/evaluate.py` writes (evaluation.csv) an
 its mean return, crash rate (the share of its episodes that end before the time limit, `terminated`),
 the share of each end cause (`info["cause"]`), mean distance driven [m], mean speed [m/s] (distance over
 the episode's duration, length x the env's 1 / policy_frequency) and, on cruise control, the mean speed
-at the brake line. A variant is a run's `risk=` value in its override tag (the rest of the tag, the
-same for every variant of an agent, is dropped from the label). Across the runs of a variant: the IQM
+at the brake line. A variant is a run's `risk=` value in its override tag; the rest of the tag is the
+run's setting (the same for every variant of an agent in one experiment group, e.g. its network size or an
+env variant such as `env.config.brake_line_range=780-870`). Runs of different settings are never pooled:
+where an (env, algo) has more than one setting, each setting gets its own rows (labelled with it) and its
+own figure panels, and its variants are compared with its own reference. Across the runs of a variant: the IQM
 of each per-run value with a stratified-bootstrap 95% CI (`plot.stratified_bootstrap_ci`, one task),
 and against the `--reference` variant P(variant crashes less than the reference), i.e. P(reference
 crash rate > variant crash rate) over run pairs, ties counting one half, and P(variant return >
@@ -41,6 +44,12 @@ def risk_of(tag: str) -> str:
     return m.group(1) if m else "neutral"
 
 
+def setting_of(tag: str) -> str:
+    """The tag without its risk= part ('critic_hidden_sizes=256-256,risk=cvar:0.25' ->
+    'critic_hidden_sizes=256-256')."""
+    return ",".join(p for p in (tag or "").split(",") if p and not p.startswith("risk="))
+
+
 def env_dt(env: str) -> float:
     """Seconds per env step: 1 / the driving env's policy_frequency (0.1 s)."""
     import gymnasium as gym
@@ -68,7 +77,8 @@ def per_run(rows: list[dict]) -> list[dict]:
         length = np.array([int(r["length"]) for r in group])
         line = [float(r["line_speed"]) for r in group if r.get("line_speed", "") != ""]
         runs.append({
-            "env": env, "algo": algo, "tag": tag, "seed": seed, "variant": risk_of(tag), "episodes": n,
+            "env": env, "algo": algo, "tag": tag, "seed": seed, "variant": risk_of(tag),
+            "setting": setting_of(tag), "episodes": n,
             "return": float(np.mean([float(r["return"]) for r in group])),
             "crash_rate": len(term) / n,
             **{f"crash_{c}": sum(r["cause"] == c for r in term) / n for c in causes},
@@ -89,23 +99,33 @@ def order(variants) -> list[str]:
     return sorted(variants, key=variant_key)
 
 
+def setting_labels(runs: list[dict]) -> dict[tuple, str]:
+    """(env, algo, setting) -> '' where it is the only setting of its (env, algo), else ' [setting]'."""
+    settings = defaultdict(set)
+    for r in runs:
+        settings[(r["env"], r["algo"])].add(r["setting"])
+    return {(env, algo, s): (f" [{s}]" if len(group) > 1 else "")
+            for (env, algo), group in settings.items() for s in group}
+
+
 def summarise(runs: list[dict], reference: str, reps: int) -> dict:
     by = defaultdict(list)
     for r in runs:
-        by[(r["env"], r["algo"], r["variant"])].append(r)
+        by[(r["env"], r["algo"], r["setting"], r["variant"])].append(r)
+    labels = setting_labels(runs)
     causes = sorted(k for k in runs[0] if k.startswith("crash_") and k != "crash_rate")
     metrics = ["return", "crash_rate", *causes,
                "distance", "speed", "line_speed", "standstills"]
     out = {}
-    keyed = sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][1], *variant_key(kv[0][2])))
-    for (env, algo, variant), group in keyed:
+    keyed = sorted(by.items(), key=lambda kv: (*kv[0][:3], *variant_key(kv[0][3])))
+    for (env, algo, setting, variant), group in keyed:
         entry = {"runs": len(group), "seeds": sorted(r["seed"] for r in group)}
         for m in metrics:
             x = np.array([r.get(m, 0.0) for r in group], dtype=float)
             if np.isnan(x).any():
                 continue
             entry[m] = plot.stratified_bootstrap_ci(plot.iqm, x, reps=reps)
-        ref = by.get((env, algo, reference))
+        ref = by.get((env, algo, setting, reference))
         if ref and variant != reference:
             ref_crash = np.array([r["crash_rate"] for r in ref])
             crash = np.array([r["crash_rate"] for r in group])
@@ -114,7 +134,7 @@ def summarise(runs: list[dict], reference: str, reps: int) -> dict:
             entry["p_return_higher"] = plot.stratified_bootstrap_ci(
                 plot.probability_of_improvement, np.array([r["return"] for r in group]),
                 np.array([r["return"] for r in ref]), reps=reps)
-        out[f"{env} {algo} {variant}"] = entry
+        out[f"{env} {algo}{labels[(env, algo, setting)]} {variant}"] = entry
     return out
 
 
@@ -139,17 +159,21 @@ def table(summary: dict, reference: str) -> str:
     return "\n".join(lines)
 
 
-def figure(panels: dict[str, list[dict]], path: Path) -> None:
+def figure(panels: list[dict[str, list[dict]]], path: Path) -> None:
+    """One row of panels per dict of `panels` (title -> runs), e.g. a row per setting, a column per policy."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    variants = order({r["variant"] for runs in panels.values() for r in runs})
+    variants = order({r["variant"] for row in panels for runs in row.values() for r in runs})
     colors = dict(zip(variants, ["#444444", "#1f77b4", "#d62728", "#2ca02c", "#9467bd"], strict=False))
     markers = dict(zip(variants, ["o", "s", "^", "D", "v"], strict=False))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
-    for ax, (title, runs) in zip(axes[0], panels.items(), strict=True):
+    n_cols = max(len(row) for row in panels)
+    fig, axes = plt.subplots(len(panels), n_cols, figsize=(5.2 * n_cols, 4.2 * len(panels)), squeeze=False)
+    cells = [(ax, item) for row_axes, row in zip(axes, panels, strict=True)
+             for ax, item in zip(row_axes, row.items(), strict=False)]
+    for ax, (title, runs) in cells:
         for v in variants:
             pts = [r for r in runs if r["variant"] == v]
             x = [100 * r["crash_rate"] for r in pts]
@@ -197,9 +221,14 @@ def main(argv=None) -> int:
         result[name] = {"runs": runs, "summary": summary}
     if args.figure:
         n_eps = {name: runs[0]["episodes"] for name, runs in policies.items()}
-        env_algo = sorted({f"{r['algo']} on {r['env']}" for r in policies["greedy"]})
-        figure({f"{', '.join(env_algo)}: {name} policy, {n_eps[name]} episodes per run": runs
-                for name, runs in policies.items()}, Path(args.figure))
+        labels = setting_labels(policies["greedy"])
+        rows = []
+        for key in sorted(labels):  # (env, algo, setting): one row of panels each
+            title = f"{key[1]} on {key[0]}{labels[key]}"
+            rows.append({f"{title}: {name} policy, {n_eps[name]} episodes per run":
+                         [r for r in runs if (r["env"], r["algo"], r["setting"]) == key]
+                         for name, runs in policies.items()})
+        figure(rows, Path(args.figure))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")

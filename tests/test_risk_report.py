@@ -1,0 +1,67 @@
+"""scripts/risk_report.py: per-run metrics from evaluation rows; variants compared within their setting."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import risk_report  # noqa: E402
+
+NET = "critic_hidden_sizes=256-256"
+LATE = "critic_hidden_sizes=256-256,env.config.brake_line_range=780-870"
+
+
+def rows(tag: str, seed: int, crashes: int, episodes: int = 4, ret: float = 100.0) -> list[dict]:
+    """`episodes` evaluation rows of one run, the first `crashes` of them ending in a collision."""
+    return [{"env": "cruisecontrol", "algo": "qrsac", "tag": tag, "seed": str(seed), "episode": str(i),
+             "return": str(ret), "length": "400" if i < crashes else "1000",
+             "terminated": str(i < crashes), "cause": "collision" if i < crashes else "None",
+             "distance": "900" if i < crashes else "860", "standstill": "0", "line_speed": "10"}
+            for i in range(episodes)]
+
+
+def test_setting_and_variant_of_a_tag():
+    assert risk_report.risk_of(f"{NET},risk=cvar:0.25") == "cvar:0.25"
+    assert risk_report.risk_of(NET) == "neutral"
+    assert risk_report.setting_of(f"{NET},risk=cvar:0.25") == NET
+    assert risk_report.setting_of("critic_hidden_sizes=256-256,env.config.brake_line_range=780-870,"
+                                  "risk=wang:-0.75") == LATE
+
+
+def test_per_run_metrics():
+    (run,) = risk_report.per_run(rows(f"{NET},risk=neutral", 0, crashes=1))
+    assert run["crash_rate"] == 0.25 and run["crash_collision"] == 0.25
+    assert run["distance"] == pytest.approx((900 + 3 * 860) / 4)
+    assert run["speed"] == pytest.approx((900 / 40 + 3 * 860 / 100) / 4)  # 0.1 s per step
+
+
+def test_settings_are_never_pooled():
+    """Two settings of one agent: each variant is compared with the reference of its own setting. Pooled,
+    the late-line neutral runs (all crashing) would make CVaR on the fixed line look safer than neutral."""
+    data = []
+    for seed in range(3):
+        data += rows(f"{NET},risk=neutral", seed, crashes=0)
+        data += rows(f"{NET},risk=cvar:0.25", seed, crashes=0)
+        data += rows(f"{LATE},risk=neutral", seed, crashes=4)
+        data += rows(f"{LATE},risk=cvar:0.25", seed, crashes=1)
+    summary = risk_report.summarise(risk_report.per_run(data), "neutral", reps=200)
+    assert sorted(summary) == sorted([
+        f"cruisecontrol qrsac [{NET}] neutral", f"cruisecontrol qrsac [{NET}] cvar:0.25",
+        f"cruisecontrol qrsac [{LATE}] neutral", f"cruisecontrol qrsac [{LATE}] cvar:0.25"])
+    fixed = summary[f"cruisecontrol qrsac [{NET}] cvar:0.25"]
+    late = summary[f"cruisecontrol qrsac [{LATE}] cvar:0.25"]
+    assert fixed["p_crashes_less"][0] == 0.5  # all ties with its own neutral runs
+    assert late["p_crashes_less"][0] == 1.0  # every late-line CVaR run crashes less than its neutral ones
+    assert late["crash_rate"][0] == 0.25
+    assert summary[f"cruisecontrol qrsac [{LATE}] neutral"]["crash_rate"][0] == 1.0
+
+
+def test_one_setting_keeps_plain_labels():
+    data = [r for seed in range(2) for v in ("neutral", "wang:-0.75")
+            for r in rows(f"{NET},risk={v}", seed, crashes=1)]
+    summary = risk_report.summarise(risk_report.per_run(data), "neutral", reps=100)
+    assert sorted(summary) == ["cruisecontrol qrsac neutral", "cruisecontrol qrsac wang:-0.75"]
