@@ -1,7 +1,7 @@
 """The table and the Pareto figure of docs/results.md, "Beyond the thesis: risk-sensitive driving".
 
-    python scripts/risk_report.py results/risk/evaluation/greedy/evaluation.csv \
-        [--sampled results/risk/evaluation/sampled/evaluation.csv] [--reference neutral] \
+    python scripts/risk_report.py results/risk/evaluation/greedy/evaluation.csv [more greedy CSVs] \
+        [--sampled results/risk/evaluation/sampled/evaluation.csv [more]] [--reference neutral] \
         [--figure docs/figures/risk-pareto.png] [--json results/risk/evaluation/summary.json] [--reps 2000]
 
 Reads the per-episode rows that `scripts/evaluate.py` writes (evaluation.csv) and reduces each run to
@@ -196,15 +196,20 @@ def figure(panels: list[dict[str, list[dict]]], path: Path) -> None:
     print(f"wrote {path}")
 
 
-def read(path: str) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+def read(paths: list[str]) -> list[dict]:
+    """The rows of every evaluation.csv in `paths` (e.g. one per experiment group), in order."""
+    out = []
+    for path in paths:
+        with open(path, newline="") as f:
+            out += list(csv.DictReader(f))
+    return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("greedy", help="evaluation.csv of the greedy episodes")
-    p.add_argument("--sampled", help="evaluation.csv of the sampled-policy episodes (--stochastic)")
+    p.add_argument("greedy", nargs="+", help="evaluation.csv file(s) of the greedy episodes")
+    p.add_argument("--sampled", nargs="+", help="evaluation.csv file(s) of the sampled-policy episodes "
+                                                "(--stochastic)")
     p.add_argument("--reference", default="neutral")
     p.add_argument("--figure", default=None)
     p.add_argument("--json", default=None)

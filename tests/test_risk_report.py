@@ -65,3 +65,26 @@ def test_one_setting_keeps_plain_labels():
             for r in rows(f"{NET},risk={v}", seed, crashes=1)]
     summary = risk_report.summarise(risk_report.per_run(data), "neutral", reps=100)
     assert sorted(summary) == ["cruisecontrol qrsac neutral", "cruisecontrol qrsac wang:-0.75"]
+
+
+def test_main_reads_one_csv_per_group(tmp_path):
+    """The groups' evaluation.csv files together: one summary, the settings apart."""
+    import csv
+    import json
+
+    paths = []
+    for k, tag in enumerate((NET, LATE)):
+        data = [r for seed in range(2) for v in ("neutral", "cvar:0.25")
+                for r in rows(f"{tag},risk={v}", seed, crashes=k)]
+        path = tmp_path / f"group{k}.csv"
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(data[0]))
+            writer.writeheader()
+            writer.writerows(data)
+        paths.append(str(path))
+    out = tmp_path / "summary.json"
+    figure = tmp_path / "f.png"
+    assert risk_report.main([*paths, "--json", str(out), "--reps", "50", "--figure", str(figure)]) == 0
+    summary = json.loads(out.read_text())["greedy"]["summary"]
+    assert len(summary) == 4 and summary[f"cruisecontrol qrsac [{LATE}] neutral"]["crash_rate"][0] == 0.25
+    assert figure.stat().st_size > 0
