@@ -11,6 +11,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -632,7 +633,14 @@ def test_tracked_results_are_finished_runs_of_the_experiment_files():
         with open(run_dir / "episodes.csv") as f:
             rows = [(int(r["step"]), int(r["length"])) for r in csv.DictReader(f)]
         ends = [0] + [step for step, _ in rows]
-        assert all(ends[i + 1] - ends[i] == length for i, (_, length) in enumerate(rows)), name
+        # an earlier launch that ended mid-episode (its --total-steps T inside an episode) left that episode
+        # unfinished: the resumed run starts a new episode at step T + 1, so the only gap allowed is one that
+        # ends at such a T
+        launches = re.findall(r"^--- .* --total-steps (\d+)", (run_dir / "run.log").read_text(), re.M)
+        cuts = {int(t) for t in launches[:-1]}
+        starts = [end - length for end, (_, length) in zip(ends[1:], rows, strict=True)]
+        assert all(start == ends[i] or (start in cuts and ends[i] < start)
+                   for i, start in enumerate(starts)), name
         assert spec.total_steps - 1000 < ends[-1] <= spec.total_steps, name  # episodes last <= 1000 steps
 
 
