@@ -187,7 +187,7 @@ def figure(panels: list[dict[str, list[dict]]], path: Path) -> None:
                            edgecolors="black", linewidths=1.2, zorder=3)
         ax.set_xlabel("crash rate (% of episodes ending before the time limit)")
         ax.set_ylabel("mean return per episode")
-        ax.set_title(title, fontsize=10)
+        ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
     axes[0][0].legend(title="risk (large: IQM; labels: seed)", fontsize=8, title_fontsize=8)
     fig.tight_layout()
@@ -229,8 +229,8 @@ def main(argv=None) -> int:
         labels = setting_labels(policies["greedy"])
         rows = []
         for key in sorted(labels):  # (env, algo, setting): one row of panels each
-            title = f"{key[1]} on {key[0]}{labels[key]}"
-            rows.append({f"{title}: {name} policy, {n_eps[name]} episodes per run":
+            setting = f"\n{key[2]}" if labels[key] else ""  # the setting on a line of its own
+            rows.append({f"{key[1]} on {key[0]}: {name} policy, {n_eps[name]} episodes per run{setting}":
                          [r for r in runs if (r["env"], r["algo"], r["setting"]) == key]
                          for name, runs in policies.items()})
         figure(rows, Path(args.figure))
