@@ -73,6 +73,7 @@ from torch import nn
 
 import envs
 from dsac.buffer import ReplayBuffer
+from envs.viz import end_cause
 
 
 @dataclass
@@ -978,7 +979,8 @@ def load_agent(cls, path, env, device, load_buffer: bool, env_kwargs: dict | Non
 def evaluate_policy(agent, n_episodes: int, seed: int, env=None) -> dict:
     """Deterministic episodes, episode i reset with seed + i, on `env` (alias, id or Env) or else the agent's
     evaluation env: made by name like the training env, or a deep copy of the env object it was given.
-    Returns {"returns", "lengths" (arrays), "causes" (info["cause"] at each end, where the env gives one)}."""
+    Returns {"returns", "lengths" (arrays), "causes" (`envs.viz.end_cause` of each end: the driving envs'
+    info["cause"], else "terminated", or "truncated" at a time limit)}."""
     name = agent.NAME
     if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 0:
         raise ValueError(f"{name}.evaluate: n_episodes must be an integer >= 0, got {n_episodes!r}")
@@ -1009,8 +1011,7 @@ def evaluate_policy(agent, n_episodes: int, seed: int, env=None) -> dict:
             returns[i] += float(reward)
             lengths[i] += 1
             done = terminated or truncated
-        cause = info.get("cause")  # the driving envs' end cause; None at their time limit
-        causes.append(str(cause) if cause is not None else ("terminated" if terminated else "truncated"))
+        causes.append(end_cause(info, terminated, truncated))
     return {"returns": returns, "lengths": lengths, "causes": causes}
 
 

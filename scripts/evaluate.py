@@ -132,6 +132,7 @@ def rollout(agent, env, env_seed: int, deterministic: bool, steps: list[dict] | 
     and distance (if any), and the standstill and speed at the brake line (`brake_line_stats`). With a
     `steps` list, appends to it one row per step (`StepRecorder`; `step` counts from 0)."""
     from envs.controllers import run_episode
+    from envs.viz import end_cause
 
     infos = []
     recorder = StepRecorder(env) if steps is not None else None
@@ -140,7 +141,7 @@ def rollout(agent, env, env_seed: int, deterministic: bool, steps: list[dict] | 
     if recorder is not None:
         steps.extend({"step": t, **row} for t, row in enumerate(recorder.steps))
     info = out["info"]
-    cause = info.get("cause") or ("truncated" if out["truncated"] and not out["terminated"] else "")
+    cause = end_cause(info, out["terminated"], out["truncated"])
     distance = info.get("distance")
     return {"return": float(out["return"]), "length": out["length"], "terminated": bool(out["terminated"]),
             "cause": cause, "distance": "" if distance is None else float(distance),
