@@ -16,7 +16,8 @@ own figure panels, and its variants are compared with its own reference. Across 
 of each per-run value with a stratified-bootstrap 95% CI (`plot.stratified_bootstrap_ci`, one task),
 and against the `--reference` variant P(variant crashes less than the reference), i.e. P(reference
 crash rate > variant crash rate) over run pairs, ties counting one half, and P(variant return >
-reference return), each with its bootstrap CI. Prints one markdown table per policy (greedy, sampled)
+reference return), each with its bootstrap CI; after the crash rate's IQM, the rate pooled over all the
+variant's episodes. Prints one markdown table per policy (greedy, sampled)
 and writes the figure (return against crash rate, one point per run and variant) and a JSON summary.
 """
 
@@ -119,7 +120,9 @@ def summarise(runs: list[dict], reference: str, reps: int) -> dict:
     out = {}
     keyed = sorted(by.items(), key=lambda kv: (*kv[0][:3], *variant_key(kv[0][3])))
     for (env, algo, setting, variant), group in keyed:
-        entry = {"runs": len(group), "seeds": sorted(r["seed"] for r in group)}
+        entry = {"runs": len(group), "seeds": sorted(r["seed"] for r in group),
+                 "pooled_crash_rate": sum(r["crash_rate"] * r["episodes"] for r in group)
+                 / sum(r["episodes"] for r in group)}  # over all the variant's episodes
         for m in metrics:
             x = np.array([r.get(m, 0.0) for r in group], dtype=float)
             if np.isnan(x).any():
@@ -153,7 +156,8 @@ def table(summary: dict, reference: str) -> str:
         line = fmt(e["line_speed"]) if "line_speed" in e else "-"
         pc = fmt(e["p_crashes_less"], digits=2) if "p_crashes_less" in e else "-"
         pr = fmt(e["p_return_higher"], digits=2) if "p_return_higher" in e else "-"
-        lines.append(f"| {key} | {e['runs']} | {fmt(e['return'])} | {fmt(e['crash_rate'], 100, 0)} | "
+        lines.append(f"| {key} | {e['runs']} | {fmt(e['return'])} | {fmt(e['crash_rate'], 100, 0)} "
+                     f"(pooled {100 * e['pooled_crash_rate']:.1f}) | "
                      f"{causes} | "
                      f"{fmt(e['distance'], digits=0)} | {fmt(e['speed'])} | {line} | {pc} | {pr} |")
     return "\n".join(lines)

@@ -56,7 +56,7 @@ def test_settings_are_never_pooled():
     late = summary[f"cruisecontrol qrsac [{LATE}] cvar:0.25"]
     assert fixed["p_crashes_less"][0] == 0.5  # all ties with its own neutral runs
     assert late["p_crashes_less"][0] == 1.0  # every late-line CVaR run crashes less than its neutral ones
-    assert late["crash_rate"][0] == 0.25
+    assert late["crash_rate"][0] == 0.25 and late["pooled_crash_rate"] == 0.25
     assert summary[f"cruisecontrol qrsac [{LATE}] neutral"]["crash_rate"][0] == 1.0
 
 
