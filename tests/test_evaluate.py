@@ -329,6 +329,16 @@ def test_mp4_where_imageio_ffmpeg_is_installed_else_says_what_to_install(sac_run
     if problem is not None:
         assert "pip install" in problem and "imageio-ffmpeg" in problem and "\n" not in problem
         pytest.skip(problem)
-    out = tmp_path / "sac.mp4"
-    assert evaluate.main([str(sac_run), "--mp4", str(out), "--max-steps", "10"]) == 0
-    assert out.stat().st_size > 0
+    import imageio.v3 as iio
+
+    out, gif = tmp_path / "sac.mp4", tmp_path / "sac.gif"
+    assert evaluate.main([str(sac_run), "--mp4", str(out), "--gif", str(gif), "--max-steps", "10",
+                          "--fps", "5"]) == 0
+    video = iio.imread(out, plugin="FFMPEG")  # (frames, H, W, 3), decoded by the ffmpeg binary
+    frames, _ = gif_frames(gif)
+    assert video.shape[0] == len(frames) == 11  # the reset frame, then steps 1..10, in both files
+    assert video.shape[1:3] == frames[0].shape[:2]  # 240 x 360 is even: no padding by the encoder
+    assert iio.immeta(out, plugin="FFMPEG")["fps"] == 5
+    # lossy, but the same pictures: each decoded frame is closest to the GIF frame of the same step
+    err = np.array([[np.abs(v.astype(float) - f.astype(float)).mean() for f in frames] for v in video])
+    assert (err.argmin(axis=1) == np.arange(len(frames))).all() and err.diagonal().max() < 8
