@@ -64,10 +64,22 @@ def env_dt(env: str) -> float:
 
 
 def per_run(rows: list[dict]) -> list[dict]:
-    """One dict per run (env, algo, tag, seed) of the evaluation rows."""
+    """One dict per run (env, algo, tag, seed) of the evaluation rows. ValueError where a run has an episode
+    twice (its evaluation in two of the CSVs) or the runs have unequal numbers of episodes."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in rows:
         groups[(r["env"], r["algo"], r["tag"], int(r["seed"]))].append(r)
+    for (env, algo, tag, seed), group in groups.items():
+        episodes = [r["episode"] for r in group]
+        if len(set(episodes)) < len(episodes):
+            twice = next(e for e in episodes if episodes.count(e) > 1)
+            raise ValueError(f"{env} {algo} [{tag}] seed {seed} has episode {twice} twice: is its "
+                             "evaluation in two of the CSVs?")
+    counts = {len(g) for g in groups.values()}
+    if len(counts) > 1:
+        listed = ", ".join(map(str, sorted(counts)))
+        raise ValueError(f"the runs have unequal numbers of episodes ({listed}); evaluate every run with the "
+                         "same --episodes")
     dts = {env: env_dt(env) for env in {k[0] for k in groups}}
     causes = sorted({r["cause"] for r in rows if r["terminated"] == "True"})
     runs = []
@@ -219,9 +231,14 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--reps", type=int, default=2000)
     args = p.parse_args(argv)
-    policies = {"greedy": per_run(read(args.greedy))}
-    if args.sampled:
-        policies["sampled"] = per_run(read(args.sampled))
+    try:
+        policies = {"greedy": per_run(read(args.greedy))}
+        if args.sampled:
+            policies["sampled"] = per_run(read(args.sampled))
+    except (OSError, KeyError, ValueError) as e:
+        problem = f"missing column {e}" if isinstance(e, KeyError) else str(e)
+        print(f"risk_report: {problem}", file=sys.stderr)
+        return 2
     result = {}
     for name, runs in policies.items():
         summary = summarise(runs, args.reference, args.reps)

@@ -88,3 +88,29 @@ def test_main_reads_one_csv_per_group(tmp_path):
     summary = json.loads(out.read_text())["greedy"]["summary"]
     assert len(summary) == 4 and summary[f"cruisecontrol qrsac [{LATE}] neutral"]["crash_rate"][0] == 0.25
     assert figure.stat().st_size > 0
+
+
+def test_a_run_counted_twice_or_unequal_episode_counts_are_one_line_and_exit_2(tmp_path, capsys):
+    """Two CSVs that both hold one run's evaluation would count its episodes twice in the pooled rate and
+    its score twice in the IQM; runs evaluated with different --episodes would not be comparable."""
+    import csv
+
+    def write(name, data):
+        path = tmp_path / name
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(data[0]))
+            writer.writeheader()
+            writer.writerows(data)
+        return str(path)
+
+    first = write("a.csv", rows(f"{NET},risk=neutral", 0, 1) + rows(f"{NET},risk=cvar:0.25", 0, 1))
+    again = write("b.csv", rows(f"{NET},risk=neutral", 0, 1))
+    assert risk_report.main([first, again, "--reps", "20"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"risk_report: cruisecontrol qrsac [{NET},risk=neutral] seed 0 has episode 0 twice: is "
+                   "its evaluation in two of the CSVs?")
+    longer = write("c.csv", rows(f"{NET},risk=neutral", 1, 1, episodes=6))
+    assert risk_report.main([first, longer, "--reps", "20"]) == 2
+    assert "unequal numbers of episodes (4, 6)" in capsys.readouterr().err
+    assert risk_report.main([str(tmp_path / "missing.csv")]) == 2
+    assert capsys.readouterr().err.startswith("risk_report: ")
