@@ -2061,18 +2061,21 @@ def plot_learning_curve(run_dir, title: str, window: int = 20) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = np.loadtxt(Path(run_dir) / "episodes.csv", delimiter=",", skiprows=1, ndmin=2)
+    with open(Path(run_dir) / "episodes.csv", newline="") as f:
+        rows = [(float(r["step"]), float(r["return"])) for r in csv.DictReader(f)]
     fig, ax = plt.subplots(figsize=(7, 4))
-    if len(data):
-        steps, returns = data[:, 0], data[:, 1]
+    if rows:
+        steps, returns = np.array(rows).T  # (episodes,) each
         ax.plot(steps, returns, alpha=0.3, label="episode return")
         if len(returns) >= window:
             avg = np.convolve(returns, np.ones(window) / window, mode="valid")
             ax.plot(steps[window - 1 :], avg, label=f"moving average ({window} episodes)")
+        ax.legend(loc="best")
+    else:  # a checkpoint before the first episode end
+        ax.text(0.5, 0.5, "no finished episode yet", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("env steps")
     ax.set_ylabel("return")
     ax.set_title(title)
-    ax.legend(loc="best")
     fig.tight_layout()
     out = Path(run_dir) / "learning_curve.png"
     fig.savefig(out, dpi=100)

@@ -865,3 +865,27 @@ def test_cli_checkpoint_every_sets_the_periodic_checkpoints(tmp_path, monkeypatc
     assert all(b - a < 200 for a, b in pairwise(saved))
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["learning_rate"] == 1e-3 and config["run"]["checkpoint_every"] == 100
+
+
+def test_learning_curve_of_a_run_without_a_finished_episode_says_so_without_warnings(tmp_path):
+    """A checkpoint before the first episode end refreshes learning_curve.png from a header-only
+    episodes.csv: a picture that says so, no numpy or matplotlib warning; with episodes, their curve."""
+    from PIL import Image
+
+    (tmp_path / "episodes.csv").write_text("step,return,length,time\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        empty = dsac.dqn.plot_learning_curve(tmp_path, "empty")
+    blank = np.asarray(Image.open(empty).convert("L"))
+    rows = [(100 * (i + 1), float(i % 7), 100, 0.1 * i) for i in range(30)]
+    with open(tmp_path / "episodes.csv", "w", newline="") as f:
+        csv.writer(f).writerows([("step", "return", "length", "time"), *rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        full = np.asarray(Image.open(dsac.dqn.plot_learning_curve(tmp_path, "thirty")).convert("L"))
+    assert blank.shape == full.shape
+    # the text sits in the middle of an otherwise empty plot; the curves cover much more of the axes
+    assert (blank < 128).sum() < (full < 128).sum()
+    h, w = blank.shape
+    middle = blank[h // 2 - 10: h // 2 + 10, w // 3: 2 * w // 3]
+    assert (middle < 128).any()
