@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import sys
 from pathlib import Path
 
@@ -22,6 +23,15 @@ def rows(tag: str, seed: int, crashes: int, episodes: int = 4, ret: float = 100.
              "terminated": str(i < crashes), "cause": "collision" if i < crashes else "None",
              "distance": "900" if i < crashes else "860", "standstill": "0", "line_speed": "10"}
             for i in range(episodes)]
+
+
+def write_csv(path: Path, data: list[dict]) -> str:
+    """`data` as an evaluation.csv at `path`; returns the path as a string."""
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(data[0]))
+        writer.writeheader()
+        writer.writerows(data)
+    return str(path)
 
 
 def test_setting_and_variant_of_a_tag():
@@ -69,19 +79,13 @@ def test_one_setting_keeps_plain_labels():
 
 def test_main_reads_one_csv_per_group(tmp_path):
     """The groups' evaluation.csv files together: one summary, the settings apart."""
-    import csv
     import json
 
     paths = []
     for k, tag in enumerate((NET, LATE)):
         data = [r for seed in range(2) for v in ("neutral", "cvar:0.25")
                 for r in rows(f"{tag},risk={v}", seed, crashes=k)]
-        path = tmp_path / f"group{k}.csv"
-        with open(path, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(data[0]))
-            writer.writeheader()
-            writer.writerows(data)
-        paths.append(str(path))
+        paths.append(write_csv(tmp_path / f"group{k}.csv", data))
     out = tmp_path / "summary.json"
     figure = tmp_path / "f.png"
     assert risk_report.main([*paths, "--json", str(out), "--reps", "50", "--figure", str(figure)]) == 0
@@ -93,23 +97,14 @@ def test_main_reads_one_csv_per_group(tmp_path):
 def test_a_run_counted_twice_or_unequal_episode_counts_are_one_line_and_exit_2(tmp_path, capsys):
     """Two CSVs that both hold one run's evaluation would count its episodes twice in the pooled rate and
     its score twice in the IQM; runs evaluated with different --episodes would not be comparable."""
-    import csv
-
-    def write(name, data):
-        path = tmp_path / name
-        with open(path, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(data[0]))
-            writer.writeheader()
-            writer.writerows(data)
-        return str(path)
-
-    first = write("a.csv", rows(f"{NET},risk=neutral", 0, 1) + rows(f"{NET},risk=cvar:0.25", 0, 1))
-    again = write("b.csv", rows(f"{NET},risk=neutral", 0, 1))
+    both = rows(f"{NET},risk=neutral", 0, 1) + rows(f"{NET},risk=cvar:0.25", 0, 1)
+    first = write_csv(tmp_path / "a.csv", both)
+    again = write_csv(tmp_path / "b.csv", rows(f"{NET},risk=neutral", 0, 1))
     assert risk_report.main([first, again, "--reps", "20"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == (f"risk_report: cruisecontrol qrsac [{NET},risk=neutral] seed 0 has episode 0 twice: is "
                    "its evaluation in two of the CSVs?")
-    longer = write("c.csv", rows(f"{NET},risk=neutral", 1, 1, episodes=6))
+    longer = write_csv(tmp_path / "c.csv", rows(f"{NET},risk=neutral", 1, 1, episodes=6))
     assert risk_report.main([first, longer, "--reps", "20"]) == 2
     assert "unequal numbers of episodes (4, 6)" in capsys.readouterr().err
     assert risk_report.main([str(tmp_path / "missing.csv")]) == 2
