@@ -26,8 +26,20 @@ sys.path.insert(0, str(REPO / "scripts"))
 import plot  # noqa: E402
 
 # docs/figures/<name> -> (a string in exactly one documented plot command, the file it writes, the
-# variants it draws). Stability (sections 1-2): the runs are not tracked, so those commands are skipped.
+# variants it draws).
+DQN_C, SAC_C = (1, 20, 50, 100), (1, 2, 10, 20)  # the target-update intervals of sections 1 and 2
+STABILITY_DQN = {f"{a} [target_update_interval={c}]" for a in ("dqn", "qrdqn", "iqn") for c in DQN_C}
+STABILITY_SAC = {f"{a} [target_update_interval={c}]" for a in ("discrete_sac", "qrsac", "iqnsac")
+                 for c in SAC_C}
 FIGURES = {
+    "stability-dqn-family.png": ("--panel-by tag --algos dqn qrdqn iqn --reps", "curves_cartpole.png",
+                                 STABILITY_DQN),
+    "stability-sac-family.png": ("--panel-by tag --algos discrete_sac qrsac iqnsac --reps",
+                                 "curves_cartpole.png", STABILITY_SAC),
+    "stability-dqn-family-aggregates.png": ("--aggregate docs/figures/stability-dqn-family-aggregates.png",
+                                            "stability-dqn-family-aggregates.png", STABILITY_DQN),
+    "stability-sac-family-aggregates.png": ("--aggregate docs/figures/stability-sac-family-aggregates.png",
+                                            "stability-sac-family-aggregates.png", STABILITY_SAC),
     "cruisecontrol.png": ("--compare discrete_sac:qrdqn --compare qrsac:qrdqn", "curves_cruisecontrol.png",
                           {"dqn", "qrdqn", "discrete_sac", "qrsac"}),
     "cruisecontrol-dqn-family.png": ("--envs cruisecontrol --algos dqn qrdqn --reps",
@@ -83,7 +95,10 @@ SECTION_VARIANTS = {
 FIGURES.update({f"{env}-aggregates.png": (f"--aggregate docs/figures/{env}-aggregates.png",
                                           f"{env}-aggregates.png", variants)
                 for env, variants in SECTION_VARIANTS.items()})
-UNTRACKED = {"stability-dqn-family.png", "stability-sac-family.png"}  # results/stability is not tracked
+# Sec. 2's 60 CartPole runs are being made again (docs/results.md, "Data"): until all are tracked, its figure
+# stays that of the lost runs and its command is not run here (its aggregates come with the runs)
+PENDING = {"stability-sac-family.png"}
+SEC2_RUNS = 60  # experiments/stability.toml's third group: 3 agents x 4 values of C x 5 seeds
 OTHER_TOOLS = {"risk-pareto.png"}  # made by scripts/risk_report.py, not plot.py
 FAST = ["--reps", "100", "--points", "200"]  # later flags win over the documented --reps
 
@@ -141,7 +156,7 @@ def _variants(out: Path) -> set[str]:
 def test_every_docs_figure_has_one_documented_command():
     commands = documented_plot_commands()
     linked = set(re.findall(r"\(figures/([\w.-]+\.png)\)", (REPO / "docs" / "results.md").read_text()))
-    unknown = linked - UNTRACKED - OTHER_TOOLS - set(FIGURES)
+    unknown = linked - OTHER_TOOLS - set(FIGURES)
     assert not unknown, sorted(unknown)
     for name in FIGURES:
         if name in linked or not name.endswith("-aggregates.png"):  # the aggregates: once the docs link them
@@ -149,19 +164,15 @@ def test_every_docs_figure_has_one_documented_command():
     assert any("--algos discrete_sac qrsac iqnsac --reps 2000" in c for c in commands)  # the inline one
 
 
-def _tracked(command: str) -> bool:
-    root = plot.build_parser().parse_args(shlex.split(command)[2:]).root
-    return (REPO / root).exists()
-
-
 COMMANDS = documented_plot_commands()
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=[f"{i}" for i in range(len(COMMANDS))])
 def test_documented_plot_command_makes_its_figures(command, tmp_path):
-    if not _tracked(command):
-        pytest.skip("its runs are not tracked (docs/results.md, 'Data')")
+    if command in {figure_command(name, COMMANDS) for name in PENDING}:
+        pytest.skip("its runs are not all tracked yet (docs/results.md, 'Data')")
     args = plot.build_parser().parse_args(shlex.split(command)[2:])
+    assert (REPO / args.root).is_dir(), f"{command}: {args.root} is not tracked (docs/results.md, 'Data')"
     assert run_command(command, tmp_path, FAST) == 0, command
     if args.aggregate:
         name = Path(args.aggregate).name
@@ -184,6 +195,14 @@ def test_documented_plot_command_makes_its_figures(command, tmp_path):
             assert _variants(tmp_path) == variants, (name, command)
 
 
+def test_pending_figures_wait_for_runs_that_are_really_missing():
+    """PENDING is emptied once the last of sec. 2's runs is tracked (then its commands must remake them)."""
+    root = REPO / "results" / "stability" / "cartpole"
+    finished = [d for a in ("discrete_sac", "qrsac", "iqnsac") for d in (root / a).glob("*/seed*")
+                if (d / "done.json").exists()]
+    assert (len(finished) < SEC2_RUNS) == bool(PENDING), f"{len(finished)} of sec. 2's {SEC2_RUNS} runs done"
+
+
 def test_fixed_scores_are_what_their_command_measures():
     """envs.scores.SCORES (the lines and the normalisation of the driving figures) is the output of
     `python -m envs.scores --episodes 20 --seed 0` (about 5 s), for every driving alias."""
@@ -204,6 +223,9 @@ def regenerate(dest: Path = REPO / "docs" / "figures") -> None:
     commands = documented_plot_commands()
     done: dict[str, Path] = {}
     for name, (snippet, file, _) in FIGURES.items():
+        if name in PENDING:
+            print(f"{name}: its runs are not all tracked yet; skipped")
+            continue
         if not any(snippet in c for c in commands):
             print(f"{name}: no documented command contains {snippet!r}; skipped")
             continue

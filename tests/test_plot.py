@@ -455,8 +455,7 @@ def test_documented_plot_commands_parse_and_name_tracked_variants():
     for doc, argv in commands:
         args = plot.build_parser().parse_args(argv)  # a stale flag exits here
         root = repo / args.root
-        if not root.exists():
-            continue  # results/stability: its runs are not tracked (docs/results.md, "Data")
+        assert root.is_dir(), (doc, argv, "its runs are not tracked")
         runs = [r for r in plot.load_runs(root) if not args.envs or r.env in args.envs]
         present = {r.variant for r in runs}
         named = list(args.variants or []) + [v for c in args.compare for v in c.split(":", 1)]
