@@ -95,10 +95,6 @@ SECTION_VARIANTS = {
 FIGURES.update({f"{env}-aggregates.png": (f"--aggregate docs/figures/{env}-aggregates.png",
                                           f"{env}-aggregates.png", variants)
                 for env, variants in SECTION_VARIANTS.items()})
-# Sec. 2's 60 CartPole runs are being made again (docs/results.md, "Data"): until all are tracked, its figure
-# stays that of the lost runs and its command is not run here (its aggregates come with the runs)
-PENDING = {"stability-sac-family.png"}
-SEC2_RUNS = 60  # experiments/stability.toml's third group: 3 agents x 4 values of C x 5 seeds
 OTHER_TOOLS = {"risk-pareto.png"}  # made by scripts/risk_report.py, not plot.py
 FAST = ["--reps", "100", "--points", "200"]  # later flags win over the documented --reps
 
@@ -169,8 +165,6 @@ COMMANDS = documented_plot_commands()
 
 @pytest.mark.parametrize("command", COMMANDS, ids=[f"{i}" for i in range(len(COMMANDS))])
 def test_documented_plot_command_makes_its_figures(command, tmp_path):
-    if command in {figure_command(name, COMMANDS) for name in PENDING}:
-        pytest.skip("its runs are not all tracked yet (docs/results.md, 'Data')")
     args = plot.build_parser().parse_args(shlex.split(command)[2:])
     assert (REPO / args.root).is_dir(), f"{command}: {args.root} is not tracked (docs/results.md, 'Data')"
     assert run_command(command, tmp_path, FAST) == 0, command
@@ -195,14 +189,6 @@ def test_documented_plot_command_makes_its_figures(command, tmp_path):
             assert _variants(tmp_path) == variants, (name, command)
 
 
-def test_pending_figures_wait_for_runs_that_are_really_missing():
-    """PENDING is emptied once the last of sec. 2's runs is tracked (then its commands must remake them)."""
-    root = REPO / "results" / "stability" / "cartpole"
-    finished = [d for a in ("discrete_sac", "qrsac", "iqnsac") for d in (root / a).glob("*/seed*")
-                if (d / "done.json").exists()]
-    assert (len(finished) < SEC2_RUNS) == bool(PENDING), f"{len(finished)} of sec. 2's {SEC2_RUNS} runs done"
-
-
 def test_fixed_scores_are_what_their_command_measures():
     """envs.scores.SCORES (the lines and the normalisation of the driving figures) is the output of
     `python -m envs.scores --episodes 20 --seed 0` (about 5 s), for every driving alias."""
@@ -223,9 +209,6 @@ def regenerate(dest: Path = REPO / "docs" / "figures") -> None:
     commands = documented_plot_commands()
     done: dict[str, Path] = {}
     for name, (snippet, file, _) in FIGURES.items():
-        if name in PENDING:
-            print(f"{name}: its runs are not all tracked yet; skipped")
-            continue
         if not any(snippet in c for c in commands):
             print(f"{name}: no documented command contains {snippet!r}; skipped")
             continue
