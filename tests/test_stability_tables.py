@@ -37,7 +37,8 @@ def read_table(header: str) -> tuple[list[list[str]], int, int]:
     """The table's rows (cells stripped) and the (first, last) steps of the final-score window named last
     before it."""
     text = DOC.read_text()
-    assert text.count(header + "\n") == 1, f"docs/results.md has {text.count(header)} tables {header!r}"
+    found = text.count(header + "\n")
+    assert found == 1, f"docs/results.md has {found} tables {header!r}"
     before, after = text.split(header + "\n")
     windows = re.findall(r"steps ([\d,]+)-([\d,]+)", before)
     assert windows, f"no 'steps A-B' window before {header!r}"
